@@ -1,0 +1,327 @@
+//! Every constant of the simulator, with the authors' value as default (spec `environment.md` §5),
+//! and every fix of an authors' quirk (§14) as a named option that is off by default.
+
+use serde::{Deserialize, Serialize};
+
+use crate::scenario::SplitConfig;
+
+/// Where the pedestrians' future comes from (`sim.predict_method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PredictionMode {
+    /// No prediction: 2 features per pedestrian (`PedSim-v0`).
+    #[default]
+    None,
+    /// Ground-truth future from the data: 14 features (`PedSimPred-v0`, `truth`).
+    Truth,
+    /// A trained predictor (PCG or UAW-PCG): 14 or 42 features (`PedSimPred-v0`, `inferred`).
+    Inferred,
+}
+
+impl PredictionMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            PredictionMode::None => "none",
+            PredictionMode::Truth => "truth",
+            PredictionMode::Inferred => "inferred",
+        }
+    }
+}
+
+/// The personal-space ("danger") penalty form, paper Eq. (4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DangerPenalty {
+    /// As the authors' env files do: speed-dependent without prediction (`ped_sim_no_pred.py` at
+    /// HEAD, used by No_pred_SD and the human-driver replay), speed-independent with prediction.
+    #[default]
+    Auto,
+    /// `r_c·(PS − d)/PS` scaled as the code does: `(d − 1)·40·0.5`.
+    SpeedIndependent,
+    /// `(1 + v/v_max)` times the speed-independent form.
+    SpeedDependent,
+}
+
+/// The AV (the authors' `robot` section, unicycle kinematics).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Disc radius, m.
+    pub radius: f64,
+    /// Maximum speed, m/s (15 km/h; the authors' comment says 20 km/h).
+    pub v_pref: f64,
+    /// Maximum heading change per step, rad (a per-step change, not a rate).
+    pub max_heading_change: f64,
+    /// Below this heading change the unicycle moves straight.
+    pub straight_epsilon: f64,
+    /// Visibility range, surface to surface, m.
+    pub sensor_range: f64,
+    /// Field of view, rad (2π: every direction is visible).
+    pub fov: f64,
+    /// Distance to the goal point that counts as arrival, m (hard-coded in the authors' code).
+    pub goal_radius: f64,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig {
+            radius: 1.0,
+            v_pref: 15.0 / 3.6,
+            max_heading_change: 0.1,
+            straight_epsilon: 1e-4,
+            sensor_range: 15.0,
+            fov: 2.0 * std::f64::consts::PI,
+            goal_radius: 2.0,
+        }
+    }
+}
+
+/// Reward constants (`reward` section plus the hard-coded action penalties).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardConfig {
+    pub success_reward: f64,
+    pub collision_penalty: f64,
+    pub vehicle_collision_penalty: f64,
+    /// Personal-space margin, surface to surface, m.
+    pub discomfort_dist: f64,
+    /// Slope of the danger penalty (times the time step: 20 per metre).
+    pub discomfort_penalty_factor: f64,
+    pub danger_penalty: DangerPenalty,
+    /// `r_spin = −spin_penalty·r²` for the heading change r of the step.
+    pub spin_penalty: f64,
+    /// `r_back = −backward_penalty·|v|` when driving backwards.
+    pub backward_penalty: f64,
+    /// Collision-probability threshold δ of the uncertainty-aware prediction reward (paper Eq. 6).
+    pub collision_probability_threshold: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            success_reward: 10.0,
+            collision_penalty: -20.0,
+            vehicle_collision_penalty: -20.0,
+            discomfort_dist: 1.0,
+            discomfort_penalty_factor: 40.0,
+            danger_penalty: DangerPenalty::Auto,
+            spin_penalty: 200.0,
+            backward_penalty: 2.0,
+            collision_probability_threshold: 0.1,
+        }
+    }
+}
+
+/// Fixes of the authors' quirks (spec §14). All off by default: the faithful behaviour.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Fixes {
+    /// Update the progress potential on danger steps too, so progress is paid when it is made
+    /// (§14.2 item 12; paper Eq. 3 pays nothing during danger steps).
+    pub progress_on_danger_steps: bool,
+    /// Wrap the human driver's heading change to (−π, π] before the spin penalty (§14.2 item 15).
+    pub wrap_human_heading_change: bool,
+    /// 'truth' prediction: a pedestrian leaving at t+1 keeps its current position instead of (0, 0)
+    /// (§14.2 item 18).
+    pub truth_hold_current_position: bool,
+    /// Training: the terminal step's prediction reward comes from the terminal observation, not
+    /// from the next episode's first one (§14.2 item 13).
+    pub terminal_prediction_reward_from_terminal_state: bool,
+    /// Unicycle update in float64 instead of the authors' float32 (§12).
+    pub float64_kinematics: bool,
+    /// Report heading in (−π, π] after RL steps too, instead of [0, 2π) (§14.2 item 16).
+    pub wrap_rl_heading: bool,
+}
+
+/// The whole simulator configuration (TOML section `[env]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Step length, s. It must equal the dataset's frame period (2 Hz).
+    pub time_step: f64,
+    /// Frames beyond the last data frame before a timeout (`sim.extended_time_out`).
+    pub extended_time_out: usize,
+    pub pedestrian_radius: f64,
+    pub vehicle_radius: f64,
+    /// Value of every element of an invisible or absent pedestrian row (2·sensor_range).
+    pub padding_value: f64,
+    pub prediction: PredictionMode,
+    /// Use the predictor's covariances (UAW-PCG): 42 features and the collision-probability reward.
+    pub uncertainty_aware: bool,
+    /// Sort pedestrian rows by distance (`sort_humans`).
+    pub sort_pedestrians: bool,
+    /// Other vehicles cause collisions and are observed (`consider_veh`; off in every published model).
+    pub consider_vehicles: bool,
+    /// Replay the logged ego vehicle instead of applying actions (`robot.human_driver`).
+    pub human_driver: bool,
+    pub robot: RobotConfig,
+    pub reward: RewardConfig,
+    pub splits: SplitConfig,
+    pub fixes: Fixes,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            time_step: 0.5,
+            extended_time_out: 30,
+            pedestrian_radius: 0.3,
+            vehicle_radius: 0.7,
+            padding_value: 30.0,
+            prediction: PredictionMode::None,
+            uncertainty_aware: false,
+            sort_pedestrians: true,
+            consider_vehicles: false,
+            human_driver: false,
+            robot: RobotConfig::default(),
+            reward: RewardConfig::default(),
+            splits: SplitConfig::default(),
+            fixes: Fixes::default(),
+        }
+    }
+}
+
+/// A configuration value that cannot work: which field, what it is, what is allowed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("config field `{field}`: {message}")]
+pub struct ConfigError {
+    pub field: String,
+    pub message: String,
+}
+
+impl EnvConfig {
+    /// Features per pedestrian row of the observation: 2, 14 or 42 (spec §10).
+    pub fn features_per_pedestrian(&self) -> usize {
+        match (self.prediction, self.uncertainty_aware) {
+            (PredictionMode::None, _) => 2,
+            (_, false) => 2 * (crate::HORIZON + 1),
+            (_, true) => 6 * (crate::HORIZON + 1),
+        }
+    }
+
+    /// The danger-penalty form actually used (resolves `auto` as the authors' env files do).
+    pub fn speed_dependent_danger(&self) -> bool {
+        match self.reward.danger_penalty {
+            DangerPenalty::SpeedDependent => true,
+            DangerPenalty::SpeedIndependent => false,
+            DangerPenalty::Auto => self.prediction == PredictionMode::None,
+        }
+    }
+
+    /// Checks every value the simulator cannot run with, naming the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field: &str, message: String| Err(ConfigError { field: field.into(), message });
+        if self.time_step != 0.5 {
+            return bad("env.time_step", format!("{} s, but the HBS data are recorded at 2 Hz: only 0.5 is allowed", self.time_step));
+        }
+        let positive = [
+            ("env.pedestrian_radius", self.pedestrian_radius),
+            ("env.vehicle_radius", self.vehicle_radius),
+            ("env.robot.radius", self.robot.radius),
+            ("env.robot.v_pref", self.robot.v_pref),
+            ("env.robot.max_heading_change", self.robot.max_heading_change),
+            ("env.robot.sensor_range", self.robot.sensor_range),
+            ("env.robot.fov", self.robot.fov),
+            ("env.robot.goal_radius", self.robot.goal_radius),
+            ("env.reward.discomfort_dist", self.reward.discomfort_dist),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, format!("{v}, but it must be a positive number"));
+            }
+        }
+        let finite = [
+            ("env.robot.straight_epsilon", self.robot.straight_epsilon),
+            ("env.padding_value", self.padding_value),
+            ("env.reward.success_reward", self.reward.success_reward),
+            ("env.reward.collision_penalty", self.reward.collision_penalty),
+            ("env.reward.vehicle_collision_penalty", self.reward.vehicle_collision_penalty),
+            ("env.reward.discomfort_penalty_factor", self.reward.discomfort_penalty_factor),
+            ("env.reward.spin_penalty", self.reward.spin_penalty),
+            ("env.reward.backward_penalty", self.reward.backward_penalty),
+        ];
+        for (field, v) in finite {
+            if !v.is_finite() {
+                return bad(field, format!("{v}, but it must be a finite number"));
+            }
+        }
+        let p = self.reward.collision_probability_threshold;
+        if !(p > 0.0 && p < 1.0) {
+            return bad("env.reward.collision_probability_threshold", format!("{p}, but it must lie in (0, 1)"));
+        }
+        if self.robot.fov > 2.0 * std::f64::consts::PI + 1e-9 {
+            return bad("env.robot.fov", format!("{} rad, but it can be at most 2π", self.robot.fov));
+        }
+        if self.uncertainty_aware && self.prediction != PredictionMode::Inferred {
+            return bad(
+                "env.uncertainty_aware",
+                format!("true needs `prediction = \"inferred\"` (a predictor with covariances), but prediction is `{}`", self.prediction.name()),
+            );
+        }
+        if self.human_driver && self.prediction != PredictionMode::None {
+            return bad("env.human_driver", "the human-driver replay runs only with `prediction = \"none\"` (PedSim-v0)".into());
+        }
+        if self.splits.max_pedestrians == 0 {
+            return bad("env.splits.max_pedestrians", "0, but it must be at least 1".into());
+        }
+        if self.splits.extension_frames < self.extended_time_out + crate::HORIZON + 1 {
+            return bad(
+                "env.splits.extension_frames",
+                format!(
+                    "{}, but the episode reaches extended_time_out + horizon + 1 = {} frames past the data",
+                    self.splits.extension_frames,
+                    self.extended_time_out + crate::HORIZON + 1
+                ),
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_authors_values_and_valid() {
+        let c = EnvConfig::default();
+        c.validate().unwrap();
+        assert!((c.robot.v_pref - 4.166_666_7).abs() < 1e-6);
+        assert_eq!(c.features_per_pedestrian(), 2);
+        assert!(c.speed_dependent_danger());
+        let mut u = c.clone();
+        u.prediction = PredictionMode::Inferred;
+        u.uncertainty_aware = true;
+        assert_eq!(u.features_per_pedestrian(), 42);
+        assert!(!u.speed_dependent_danger());
+        u.uncertainty_aware = false;
+        assert_eq!(u.features_per_pedestrian(), 14);
+    }
+
+    #[test]
+    fn toml_errors_name_the_field_and_the_allowed_values() {
+        let e = toml::from_str::<EnvConfig>("prediction = \"oracle\"").unwrap_err().to_string();
+        assert!(e.contains("prediction") && e.contains("none") && e.contains("truth") && e.contains("inferred"), "{e}");
+        let e = toml::from_str::<EnvConfig>("[robot]\nspeed = 3").unwrap_err().to_string();
+        assert!(e.contains("speed") && e.contains("v_pref"), "{e}");
+        let c: EnvConfig = toml::from_str("[reward]\ndanger_penalty = \"speed-independent\"").unwrap();
+        assert!(!c.speed_dependent_danger());
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut c = EnvConfig::default();
+        c.time_step = 0.1;
+        assert_eq!(c.validate().unwrap_err().field, "env.time_step");
+        let mut c = EnvConfig::default();
+        c.robot.v_pref = -1.0;
+        assert_eq!(c.validate().unwrap_err().field, "env.robot.v_pref");
+        let mut c = EnvConfig::default();
+        c.prediction = PredictionMode::Truth;
+        c.uncertainty_aware = true;
+        assert_eq!(c.validate().unwrap_err().field, "env.uncertainty_aware");
+        let mut c = EnvConfig::default();
+        c.reward.collision_probability_threshold = 1.5;
+        assert!(c.validate().unwrap_err().to_string().contains("(0, 1)"));
+    }
+}

@@ -1,0 +1,41 @@
+//! `crowdnav-env`: the HBS shared-space crowd-navigation simulator of Golchoubian et al. (IEEE
+//! T-IV 2024), ported from the authors' code (spec `environment.md`): dataset and scenarios,
+//! unicycle AV among replayed pedestrians, the paper's reward and metrics, human-driver replay,
+//! and a parallel vector of environments. No ML dependency: predictors plug in through
+//! [`prediction::TrajectoryPredictor`].
+
+pub mod config;
+pub mod data_dir;
+pub mod dataset;
+pub mod metrics;
+pub mod planner;
+pub mod prediction;
+pub mod scenario;
+pub mod sim;
+pub mod vec_env;
+
+/// Observed history length H (frames), fixed by the dataset windows the predictors are trained on.
+pub const HISTORY: usize = 6;
+/// Prediction horizon K (frames), fixed by the published predictors.
+pub const HORIZON: usize = 6;
+
+pub use config::{ConfigError, EnvConfig, PredictionMode};
+pub use dataset::{DataError, Dataset};
+pub use metrics::{EpisodeRecord, MeanStd, MetricOptions, Outcome, Summary};
+pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
+pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};
+pub use scenario::{Scenario, ScenarioSet, Split};
+pub use sim::{Action, CrowdEnv, Observation, StepInfo, Transition};
+pub use vec_env::{VecEnv, VecStep};
+
+use std::sync::Arc;
+
+/// Loads `hbs.csv` and extracts the scenarios: the usual first step of every tool.
+pub fn load_scenarios(path: &std::path::Path, cfg: &EnvConfig) -> Result<ScenarioSet, DataError> {
+    ScenarioSet::extract(&Dataset::load(path)?, &cfg.splits)
+}
+
+/// The scenarios of `split` (or all), shared, in ascending id order: what [`CrowdEnv::new`] takes.
+pub fn scenario_list(set: &ScenarioSet, split: Option<Split>) -> Arc<Vec<Arc<Scenario>>> {
+    Arc::new(set.scenarios.iter().filter(|s| split.is_none_or(|sp| s.split == sp)).cloned().map(Arc::new).collect())
+}

@@ -1,0 +1,299 @@
+//! Scenario extraction and splits, exactly as the authors' `DataLoader` rebuilds its pickles
+//! (spec `environment.md` §2–§3): one scenario per car of the recording, that car being the ego.
+
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{DataError, Dataset, Label};
+
+/// Data frames in a per-agent array row: `[x, y, vx, vy, timestamp]` (column 4 is 0.5 in the
+/// constant-velocity extension, as in the authors' `extend_traj`).
+pub type AgentState = [f32; 5];
+
+/// Which part of the dataset a scenario belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Validation,
+    Train,
+    Test,
+}
+
+impl Split {
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Validation => "validation",
+            Split::Train => "train",
+            Split::Test => "test",
+        }
+    }
+}
+
+/// How the scenario list is cut; every number is the authors' (spec §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SplitConfig {
+    /// Vehicles at the end of the recording dropped before splitting (the code drops 20, its comment says 30).
+    pub dropped_tail: usize,
+    /// Fraction of scenarios before the test split (`int(n·0.8)`).
+    pub train_total_fraction: f64,
+    /// Fraction of that part used for validation, taken from its front (`int(n_train_total·0.2)`).
+    pub validation_fraction: f64,
+    /// Scenario indices removed from every split ("overlapping agents" in the authors' code).
+    pub excluded: Vec<usize>,
+    /// Array caps: observation padding sizes (`sim.max_human_num`, `sim.max_vehicle_num`).
+    pub max_pedestrians: usize,
+    pub max_vehicles: usize,
+    /// Constant-velocity extension length: `extended_time_out + pred_len + 1` frames.
+    pub extension_frames: usize,
+}
+
+pub const AUTHORS_EXCLUDED: [usize; 10] = [23, 145, 193, 194, 220, 250, 251, 272, 273, 309];
+
+impl Default for SplitConfig {
+    fn default() -> Self {
+        SplitConfig {
+            dropped_tail: 20,
+            train_total_fraction: 0.8,
+            validation_fraction: 0.2,
+            excluded: AUTHORS_EXCLUDED.to_vec(),
+            max_pedestrians: 60,
+            max_vehicles: 15,
+            extension_frames: 37,
+        }
+    }
+}
+
+/// Dense per-frame arrays of one class of agents (spec §3): `state[frame][agent]`, with a
+/// presence mask. Columns are agents in order of first appearance.
+#[derive(Debug, Clone)]
+pub struct AgentArrays {
+    pub ids: Vec<u32>,
+    pub n_frames: usize,
+    pub state: Vec<AgentState>,
+    pub mask: Vec<bool>,
+}
+
+impl AgentArrays {
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    /// The state of agent `i` at `frame`, if present (frames past the array end are absent).
+    #[inline]
+    pub fn get(&self, frame: usize, i: usize) -> Option<&AgentState> {
+        if frame >= self.n_frames {
+            return None;
+        }
+        let k = frame * self.ids.len() + i;
+        if self.mask[k] { Some(&self.state[k]) } else { None }
+    }
+
+    #[inline]
+    pub fn present(&self, frame: usize, i: usize) -> bool {
+        frame < self.n_frames && self.mask[frame * self.ids.len() + i]
+    }
+
+    /// The authors' `extend_traj`: agents present in the last data frame keep walking at that
+    /// frame's velocity for `ext` more frames, in float32.
+    fn extend(&mut self, data_len: usize, ext: usize) {
+        let n = self.ids.len();
+        let last = data_len - 1;
+        self.state.resize((data_len + ext) * n, [0.0; 5]);
+        self.mask.resize((data_len + ext) * n, false);
+        for i in 0..n {
+            if !self.mask[last * n + i] {
+                continue;
+            }
+            let v = [self.state[last * n + i][2], self.state[last * n + i][3]];
+            for t in 1..=ext {
+                let prev = self.state[(last + t - 1) * n + i];
+                self.state[(last + t) * n + i] = [prev[0] + 0.5 * v[0], prev[1] + 0.5 * v[1], v[0], v[1], 0.5];
+                self.mask[(last + t) * n + i] = true;
+            }
+        }
+        self.n_frames = data_len + ext;
+    }
+}
+
+/// One usable scenario: the ego car's life in the recording plus everyone around it.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    /// Global scenario index = ego vehicle id − first car id (1116).
+    pub id: usize,
+    pub split: Split,
+    pub vehicle_id: u32,
+    /// L: the number of data frames in which the ego exists.
+    pub length: usize,
+    /// Dataset `frame_id` of each data frame (extension frames have none).
+    pub dataset_frames: Vec<u32>,
+    /// The ego's own track, extended: `ego[frame]`.
+    pub ego: Vec<AgentState>,
+    pub pedestrians: AgentArrays,
+    /// Other cars (the ego excluded).
+    pub vehicles: AgentArrays,
+    /// The ego position in the last data frame L−1, float32.
+    pub goal: [f32; 2],
+}
+
+impl Scenario {
+    /// The ego position at the last observed history frame (`H−1 = 5`), where episodes start.
+    pub fn start(&self) -> [f32; 2] {
+        [self.ego[crate::HISTORY - 1][0], self.ego[crate::HISTORY - 1][1]]
+    }
+}
+
+/// Why a scenario index is not used.
+#[derive(Debug, Clone, Serialize)]
+pub struct Excluded {
+    pub id: usize,
+    pub vehicle_id: u32,
+    pub reason: &'static str,
+}
+
+/// All usable scenarios of the dataset, ascending by id, plus the excluded ones with reasons.
+#[derive(Debug, Clone)]
+pub struct ScenarioSet {
+    pub scenarios: Vec<Scenario>,
+    pub excluded: Vec<Excluded>,
+}
+
+impl ScenarioSet {
+    /// Extracts every scenario of `data` (spec §2).
+    pub fn extract(data: &Dataset, cfg: &SplitConfig) -> Result<ScenarioSet, DataError> {
+        let fail = |message: String| DataError { file: data.path.clone(), line: None, message };
+        // The preprocessing keeps frames min..max−1: the very last frame is dropped.
+        let max_frame = data.rows.iter().map(|r| r.frame_id).max().unwrap_or(0);
+        let mut by_frame: HashMap<u32, Vec<usize>> = HashMap::new();
+        let mut car_order: Vec<u32> = Vec::new();
+        let mut car_frames: HashMap<u32, Vec<usize>> = HashMap::new();
+        for (k, row) in data.rows.iter().enumerate() {
+            if row.frame_id == max_frame || row.label == Label::Bike {
+                continue;
+            }
+            by_frame.entry(row.frame_id).or_default().push(k);
+            if row.label == Label::Car {
+                car_frames
+                    .entry(row.agent_id)
+                    .or_insert_with(|| {
+                        car_order.push(row.agent_id);
+                        Vec::new()
+                    })
+                    .push(k);
+            }
+        }
+        // The authors walk rows in file order (sorted by agent, then frame); a frame's agents
+        // therefore come in ascending id order. Sort defensively for files in another order.
+        for rows in by_frame.values_mut() {
+            rows.sort_by_key(|&k| data.rows[k].agent_id);
+        }
+        let n_total = car_order.len().checked_sub(cfg.dropped_tail).ok_or_else(|| {
+            fail(format!("the dataset has {} cars, fewer than the {} dropped at its end", car_order.len(), cfg.dropped_tail))
+        })?;
+        let n_train_total = (n_total as f64 * cfg.train_total_fraction) as usize;
+        let n_val = (n_train_total as f64 * cfg.validation_fraction) as usize;
+
+        let mut scenarios = Vec::new();
+        let mut excluded = Vec::new();
+        for (id, &vehicle_id) in car_order.iter().enumerate() {
+            if id >= n_total {
+                excluded.push(Excluded {
+                    id,
+                    vehicle_id,
+                    reason: "dropped: one of the last vehicles of the recording (incomplete trajectories)",
+                });
+                continue;
+            }
+            if cfg.excluded.contains(&id) {
+                excluded.push(Excluded { id, vehicle_id, reason: "excluded by the authors: overlapping agents" });
+                continue;
+            }
+            let split = if id < n_val {
+                Split::Validation
+            } else if id < n_train_total {
+                Split::Train
+            } else {
+                Split::Test
+            };
+            let mut ego_rows = car_frames[&vehicle_id].clone();
+            ego_rows.sort_by_key(|&k| data.rows[k].frame_id);
+            let scenario = build_scenario(data, cfg, id, split, vehicle_id, &ego_rows, &by_frame).map_err(fail)?;
+            scenarios.push(scenario);
+        }
+        Ok(ScenarioSet { scenarios, excluded })
+    }
+
+    pub fn split(&self, split: Split) -> impl Iterator<Item = &Scenario> {
+        self.scenarios.iter().filter(move |s| s.split == split)
+    }
+
+    pub fn by_id(&self, id: usize) -> Option<&Scenario> {
+        self.scenarios.iter().find(|s| s.id == id)
+    }
+}
+
+fn build_scenario(
+    data: &Dataset,
+    cfg: &SplitConfig,
+    id: usize,
+    split: Split,
+    vehicle_id: u32,
+    ego_rows: &[usize],
+    by_frame: &HashMap<u32, Vec<usize>>,
+) -> Result<Scenario, String> {
+    let length = ego_rows.len();
+    if length < crate::HISTORY + 1 {
+        return Err(format!("scenario {id} (vehicle {vehicle_id}) has only {length} frames"));
+    }
+    let dataset_frames: Vec<u32> = ego_rows.iter().map(|&k| data.rows[k].frame_id).collect();
+    let state = |k: usize| {
+        let r = &data.rows[k];
+        [r.x, r.y, r.vx, r.vy, r.timestamp]
+    };
+    let mut ego: Vec<AgentState> = ego_rows.iter().map(|&k| state(k)).collect();
+
+    let arrays = |label: Label, cap: usize, what: &str| -> Result<AgentArrays, String> {
+        let mut ids: Vec<u32> = Vec::new();
+        let mut column: HashMap<u32, usize> = HashMap::new();
+        let mut entries: Vec<(usize, usize, AgentState)> = Vec::new();
+        for (f, frame) in dataset_frames.iter().enumerate() {
+            for &k in by_frame.get(frame).map(Vec::as_slice).unwrap_or(&[]) {
+                let r = &data.rows[k];
+                if r.label != label || r.agent_id == vehicle_id {
+                    continue;
+                }
+                let i = *column.entry(r.agent_id).or_insert_with(|| {
+                    ids.push(r.agent_id);
+                    ids.len() - 1
+                });
+                entries.push((f, i, state(k)));
+            }
+        }
+        if ids.len() > cap {
+            return Err(format!("scenario {id} has {} {what}, more than the cap of {cap}", ids.len()));
+        }
+        let n = ids.len();
+        let mut a = AgentArrays { ids, n_frames: length, state: vec![[0.0; 5]; length * n], mask: vec![false; length * n] };
+        for (f, i, s) in entries {
+            a.state[f * n + i] = s;
+            a.mask[f * n + i] = true;
+        }
+        a.extend(length, cfg.extension_frames);
+        Ok(a)
+    };
+    let pedestrians = arrays(Label::Pedestrian, cfg.max_pedestrians, "pedestrians")?;
+    let vehicles = arrays(Label::Car, cfg.max_vehicles, "other vehicles")?;
+
+    let goal = [ego[length - 1][0], ego[length - 1][1]];
+    let v = [ego[length - 1][2], ego[length - 1][3]];
+    for _ in 0..cfg.extension_frames {
+        let p = *ego.last().unwrap();
+        ego.push([p[0] + 0.5 * v[0], p[1] + 0.5 * v[1], v[0], v[1], 0.5]);
+    }
+    Ok(Scenario { id, split, vehicle_id, length, dataset_frames, ego, pedestrians, vehicles, goal })
+}
