@@ -1,1 +1,76 @@
-fn main(){}
+//! `crowdnav`: the one command-line tool of the project. Each subcommand lives in its own module;
+//! this file only parses arguments and dispatches.
+
+mod bench;
+mod config;
+mod data;
+mod eval;
+mod output;
+mod render;
+mod scenarios;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+/// Uncertainty-aware DRL crowd navigation on the HBS shared-space dataset.
+///
+/// Reproduces Golchoubian et al., "Uncertainty-Aware DRL for Autonomous Vehicle Crowd Navigation in
+/// Shared Space" (IEEE T-IV 2024): a simulator replaying the real HBS pedestrians around a unicycle
+/// AV, the paper's reward and metrics, and its baselines.
+///
+/// The dataset is found through --data, then CROWDNAV_DATA_DIR, then the user cache
+/// (~/.cache/crowdnav, filled by `crowdnav data fetch`). Logs go to stderr; set CROWDNAV_LOG
+/// (e.g. `debug`, `crowdnav_env=trace`) to see more.
+#[derive(Parser, Debug)]
+#[command(name = "crowdnav", version, propagate_version = true, max_term_width = 100)]
+struct Cli {
+    /// Directory holding hbs.csv (default: $CROWDNAV_DATA_DIR, then the user cache).
+    #[arg(long, global = true, value_name = "DIR")]
+    data: Option<PathBuf>,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the scenarios (one per car of the recording) with their split, length and time limit.
+    Scenarios(scenarios::Args),
+    /// Evaluate a planner on a split and print the paper's Table III metrics.
+    Eval(eval::Args),
+    /// Draw a scenario as in the paper's figures: a PNG snapshot or a GIF of the whole episode.
+    Render(render::Args),
+    /// Measure throughput (prints JSON with --format json).
+    #[command(subcommand)]
+    Bench(bench::Command),
+    /// Get or locate the HBS dataset.
+    #[command(subcommand)]
+    Data(data::Command),
+}
+
+fn main() {
+    // Die quietly on a closed pipe (`crowdnav scenarios | head`) like other Unix tools, instead of
+    // panicking on the next print.
+    #[cfg(unix)]
+    // SAFETY: called before any thread starts; restores the default disposition of one signal.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+    let filter = tracing_subscriber::EnvFilter::try_from_env("CROWDNAV_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let cli = Cli::parse();
+    let data = cli.data.as_deref();
+    let result = match cli.command {
+        Command::Scenarios(a) => scenarios::run(a, data),
+        Command::Eval(a) => eval::run(a, data),
+        Command::Render(a) => render::run(a, data),
+        Command::Bench(c) => bench::run(c, data),
+        Command::Data(c) => data::run(c, data),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -297,3 +297,80 @@ fn build_scenario(
     }
     Ok(Scenario { id, split, vehicle_id, length, dataset_frames, ego, pedestrians, vehicles, goal })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testkit::{Track, scenarios, standing, walking};
+
+    #[test]
+    fn columns_follow_first_appearance_and_the_extension_walks_on() {
+        let list = scenarios(&[
+            walking("car", 1116, 10..30, 0.0, 0.0, 2.0, 0.0),
+            standing("car", 1117, 0..12, 50.0, 50.0),
+            standing("ped", 7, 15..30, 3.0, 3.0),
+            walking("ped", 9, 5..29, 1.0, 1.0, 0.0, 1.0),
+            standing("bike", 5, 10..30, 2.0, 2.0),
+        ]);
+        let s = &list[0];
+        assert_eq!((s.id, s.vehicle_id, s.length), (0, 1116, 20));
+        // Pedestrian 9 appears first (frame 10 of the data = env frame 0), then 7; bikes are ignored.
+        assert_eq!(s.pedestrians.ids, vec![9, 7]);
+        assert_eq!(s.vehicles.ids, vec![1117]);
+        assert!(s.vehicles.present(1, 0) && !s.vehicles.present(2, 0));
+        assert!(!s.pedestrians.present(4, 1) && s.pedestrians.present(5, 1));
+        // Goal = last data position; the ego extension continues at the last velocity.
+        assert_eq!(s.goal, [19.0, 0.0]);
+        assert_eq!(s.ego.len(), 20 + 37);
+        assert_eq!(s.ego[20 + 36], [19.0 + 37.0, 0.0, 2.0, 0.0, 0.5]);
+        // Pedestrian 9 leaves before the last data frame: not extended. Pedestrian 7 stands on.
+        assert_eq!(s.pedestrians.get(19, 0), None);
+        assert_eq!(s.pedestrians.get(56, 1), Some(&[3.0, 3.0, 0.0, 0.0, 0.5]));
+        assert_eq!(s.pedestrians.get(57, 1), None);
+        assert_eq!(s.start(), [5.0, 0.0]);
+        // The other car is an ego of its own scenario.
+        assert_eq!(list[1].vehicles.ids, vec![1116]);
+    }
+
+    #[test]
+    fn authors_split_sizes_and_exclusions() {
+        // 331 cars, each alone in its own 8 frames.
+        let cars: Vec<Track> = (0..331).map(|k| standing("car", 1116 + k, 8 * k..8 * k + 8, k as f32, 0.0)).collect();
+        let mut rows = String::from("frame_id,agent_id,pos_x,pos_y,label,scene_id,timestamp,vel_x,vel_y\n");
+        for t in &cars {
+            for &(f, x, y, _, _) in &t.rows {
+                rows += &format!("{f},{},{x},{y},car,0,{},0,0\n", t.id, f as f32 * 0.5);
+            }
+        }
+        rows += &format!("{},1,0,0,ped,0,0,0,0\n", 8 * 331);
+        let data = crate::Dataset::parse(std::path::Path::new("s.csv"), &rows).unwrap();
+        let set = ScenarioSet::extract(&data, &SplitConfig::default()).unwrap();
+        let count = |sp| set.split(sp).count();
+        assert_eq!((count(Split::Validation), count(Split::Train), count(Split::Test)), (48, 195, 58));
+        assert_eq!(set.excluded.len(), 30);
+        assert!(set.by_id(48).is_some_and(|s| s.split == Split::Validation));
+        assert!(set.by_id(49).is_some_and(|s| s.split == Split::Train));
+        assert!(set.by_id(248).is_some_and(|s| s.split == Split::Test));
+        assert!(set.by_id(23).is_none() && set.by_id(311).is_none());
+        let reason = |id| set.excluded.iter().find(|e| e.id == id).unwrap().reason;
+        assert!(reason(23).contains("overlapping"));
+        assert!(reason(330).contains("last vehicles"));
+    }
+
+    #[test]
+    fn too_many_pedestrians_is_an_error_not_a_truncation() {
+        let mut tracks = vec![standing("car", 1116, 0..10, 0.0, 0.0)];
+        tracks.extend((0..61).map(|i| standing("ped", i + 1, 0..10, i as f32, 5.0)));
+        let mut text = String::from("frame_id,agent_id,pos_x,pos_y,label,scene_id,timestamp,vel_x,vel_y\n");
+        for t in &tracks {
+            for &(f, x, y, _, _) in &t.rows {
+                text += &format!("{f},{},{x},{y},{},0,0,0,0\n", t.id, t.label);
+            }
+        }
+        text += "10,999,0,0,ped,0,0,0,0\n";
+        let data = crate::Dataset::parse(std::path::Path::new("s.csv"), &text).unwrap();
+        let cfg = SplitConfig { dropped_tail: 0, excluded: vec![], ..SplitConfig::default() };
+        let e = ScenarioSet::extract(&data, &cfg).unwrap_err();
+        assert!(e.message.contains("61 pedestrians, more than the cap of 60"), "{e}");
+    }
+}

@@ -620,3 +620,304 @@ impl CrowdEnv {
         self.obs.visible_vehicles = rows.len();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DangerPenalty;
+    use crate::testkit::{scenarios, standing, walking};
+
+    const V: f32 = (15.0f64 / 3.6) as f32;
+
+    /// An ego car driving +x at 2 m/s from (0, 0) for 40 frames: the AV starts at x = 5 (frame 5),
+    /// the goal is x = 39. Pedestrians as given.
+    fn world(peds: Vec<crate::testkit::Track>) -> Arc<Vec<Arc<Scenario>>> {
+        let mut tracks = vec![walking("car", 1116, 0..40, 0.0, 0.0, 2.0, 0.0)];
+        tracks.extend(peds);
+        scenarios(&tracks)
+    }
+
+    fn env(cfg: EnvConfig, peds: Vec<crate::testkit::Track>) -> CrowdEnv {
+        let mut e = CrowdEnv::new(cfg, world(peds), None).unwrap();
+        e.reset(0);
+        e
+    }
+
+    fn close(a: f64, b: f64, tol: f64) {
+        assert!((a - b).abs() <= tol, "{a} vs {b}");
+    }
+
+    #[test]
+    fn unicycle_straight_arc_and_heading_wrap() {
+        let s = RobotState { px: 1.0, py: 2.0, theta: 0.0, ..Default::default() };
+        let n = unicycle_f32(&s, 2.0, 0.0, 0.5, 1e-4);
+        assert_eq!((n.px, n.py, n.vx, n.vy), (2.0, 2.0, 2.0, 0.0));
+        // Arc of radius R = v/(r/dt) = 20 m, turning left by 0.1 rad.
+        let n = unicycle_f32(&s, 4.0, 0.1, 0.5, 1e-4);
+        close(n.px as f64, 1.0 + 20.0 * 0.1f64.sin(), 1e-4);
+        close(n.py as f64, 2.0 + 20.0 * (1.0 - 0.1f64.cos()), 1e-4);
+        close(n.theta as f64, 0.1, 1e-7);
+        // Python modulo: heading in [0, 2π) after an RL step, and the velocity uses the new heading.
+        let s = RobotState { theta: 6.25, ..Default::default() };
+        let n = unicycle_f32(&s, 1.0, 0.1, 0.5, 1e-4);
+        close(n.theta as f64, 6.35 - std::f64::consts::TAU, 1e-5);
+        close(n.vx as f64, (n.theta as f64).cos(), 1e-6);
+        let s = RobotState { theta: 0.05, ..Default::default() };
+        close(unicycle_f32(&s, 1.0, -0.1, 0.5, 1e-4).theta as f64, std::f64::consts::TAU - 0.05, 1e-5);
+        // float64 variant agrees closely away from the small-r cancellation.
+        let s = RobotState { px: 30.0, py: 40.0, theta: 1.0, ..Default::default() };
+        let (a, b) = (unicycle_f32(&s, 3.0, 0.05, 0.5, 1e-4), unicycle_f64(&s, 3.0, 0.05, 0.5, 1e-4));
+        close(a.px as f64, b.px as f64, 1e-4);
+    }
+
+    #[test]
+    fn actions_are_clipped_and_backward_driving_is_penalised() {
+        let mut e = env(EnvConfig::default(), vec![]);
+        let theta0 = e.robot().theta;
+        let t = e.step([3.0, -7.0]);
+        assert_eq!(e.robot().v, V);
+        close(wrap_to_pi((e.robot().theta - theta0) as f64), -0.1, 1e-6);
+        // r_spin = −200·0.1² = −2 on top of the progress reward.
+        let progress = t.env_reward + 2.0;
+        assert!(progress > 1.9 && progress < 2.1, "{progress}");
+        let mut e = env(EnvConfig::default(), vec![]);
+        let d0 = e.distance_to_goal();
+        let t = e.step([-0.5, 0.0]);
+        assert_eq!(e.robot().v, -0.5 * V);
+        assert!(e.robot().speed() > 0.0);
+        let progress = d0 - e.distance_to_goal();
+        close(t.env_reward, progress - 2.0 * 0.5 * V as f64, 1e-5);
+        assert!(progress < 0.0);
+    }
+
+    #[test]
+    fn progress_reward_is_the_drop_in_goal_distance() {
+        let mut e = env(EnvConfig::default(), vec![]);
+        let d0 = e.distance_to_goal();
+        let t = e.step([0.5, 0.0]);
+        assert_eq!(t.info, StepInfo::Nothing);
+        close(t.reward, d0 - e.distance_to_goal(), 1e-9);
+        close(t.reward, 0.5 * V as f64 * 0.5, 1e-5);
+    }
+
+    #[test]
+    fn danger_penalty_both_forms_and_potential_freeze() {
+        // A pedestrian 2.0 m ahead of where the AV will be after one step at 2 m/s (x = 6):
+        // surface distance 2.0 − 1.3 = 0.7 < 1 → danger.
+        let ped = || vec![standing("ped", 1, 0..40, 8.0, 0.0)];
+        for (form, scale) in [(DangerPenalty::SpeedIndependent, 1.0), (DangerPenalty::SpeedDependent, 1.0 + 2.0 / V as f64)] {
+            let mut cfg = EnvConfig::default();
+            cfg.reward.danger_penalty = form;
+            let mut e = env(cfg, ped());
+            let t = e.step([2.0 / V, 0.0]);
+            let StepInfo::Danger { dmin, speed } = t.info else { panic!("{:?}", t.info) };
+            close(dmin as f64, 0.7, 1e-5);
+            close(speed as f64, 2.0, 1e-5);
+            close(t.reward, 20.0 * (0.7 - 1.0) * scale, 1e-4);
+        }
+        // The potential is not updated on danger steps: the next "Nothing" step pays both steps'
+        // progress (faithful), or only its own with the fix.
+        for fix in [false, true] {
+            let mut cfg = EnvConfig::default();
+            cfg.fixes.progress_on_danger_steps = fix;
+            // Pedestrian walks away fast after frame 6, so step 2 is clear.
+            let mut e = env(cfg, vec![crate::testkit::Track {
+                label: "ped",
+                id: 1,
+                rows: (0..40).map(|f| (f, if f <= 6 { 8.0 } else { 8.0 + 50.0 }, 0.0, 0.0, 0.0)).collect(),
+            }]);
+            let d0 = e.distance_to_goal();
+            assert!(matches!(e.step([2.0 / V, 0.0]).info, StepInfo::Danger { .. }));
+            let d1 = e.distance_to_goal();
+            let t = e.step([2.0 / V, 0.0]);
+            assert_eq!(t.info, StepInfo::Nothing);
+            let want = if fix { d1 - e.distance_to_goal() } else { d0 - e.distance_to_goal() };
+            close(t.reward, want, 1e-6);
+        }
+    }
+
+    #[test]
+    fn collision_in_rl_mode_but_not_for_the_human_driver() {
+        let ped = || vec![standing("ped", 1, 0..40, 6.5, 0.0)];
+        let mut e = env(EnvConfig::default(), ped());
+        let t = e.step([2.0 / V, 0.0]);
+        assert_eq!(t.info, StepInfo::Collision);
+        assert!(t.done);
+        close(t.reward, -20.0, 1e-9);
+        let cfg = EnvConfig { human_driver: true, ..EnvConfig::default() };
+        let mut e = env(cfg, ped());
+        let t = e.step([0.0, 0.0]);
+        let StepInfo::Danger { dmin, .. } = t.info else { panic!("{:?}", t.info) };
+        assert!(dmin < 0.0);
+        assert!(!t.done);
+    }
+
+    #[test]
+    fn reaching_the_goal_and_timing_out() {
+        // The ego data end at frame 39 (x = 39): the goal. Human replay reaches it within 2 m.
+        let cfg = EnvConfig { human_driver: true, ..EnvConfig::default() };
+        let mut e = env(cfg, vec![]);
+        let mut last = None;
+        for _ in 0..60 {
+            let t = e.step([0.0, 0.0]);
+            if t.done {
+                last = Some(t);
+                break;
+            }
+        }
+        let t = last.unwrap();
+        assert_eq!(t.info, StepInfo::ReachGoal);
+        close(t.env_reward, 10.0, 1e-9);
+        assert!(e.distance_to_goal() < 2.0);
+        // Standing still: timeout on step L + 25 (frame L + 30), reward 0.
+        let mut e = env(EnvConfig::default(), vec![]);
+        let mut n = 0;
+        let t = loop {
+            n += 1;
+            let t = e.step([0.0, 0.0]);
+            if t.done {
+                break t;
+            }
+        };
+        assert_eq!(t.info, StepInfo::Timeout);
+        assert_eq!(n, 40 + 25);
+        assert_eq!(e.frame(), e.timeout_frame());
+        assert_eq!(t.reward, 0.0);
+    }
+
+    #[test]
+    fn two_feature_observation_is_sorted_padded_and_range_limited() {
+        let peds = vec![
+            standing("ped", 1, 0..40, -3.0, 8.0), // visible (centre distance ≈ 11.3)
+            standing("ped", 2, 0..40, 7.0, 1.0),  // nearest at reset (AV at x = 5)
+            standing("ped", 3, 0..40, 5.0, 16.2), // just inside the 16.3 m centre range
+            standing("ped", 4, 0..40, 5.0, 16.4), // just outside
+        ];
+        let e = env(EnvConfig::default(), peds);
+        let o = e.observation();
+        assert_eq!(e.robot().px, 5.0);
+        assert_eq!((o.width, o.visible, o.detected_human_num()), (2, 3, 3));
+        assert_eq!(o.row(0), &[2.0, 1.0]);
+        assert_eq!(o.row(1), &[-8.0, 8.0]);
+        assert!((o.row(2)[1] - 16.2).abs() < 1e-5);
+        assert_eq!(o.row(3), &[30.0, 30.0]);
+        assert_eq!(&o.visible_mask[..4], &[true, true, true, false]);
+        assert_eq!(o.spatial_edges.len(), 60 * 2);
+        assert_eq!(o.robot_node[2..6], [1.0, 39.0, 0.0, V]);
+        assert_eq!(o.temporal_edges, [2.0, 0.0]);
+        // No pedestrian: detected_human_num is the authors' dummy 1.
+        let e = env(EnvConfig::default(), vec![]);
+        assert_eq!((e.observation().visible, e.observation().detected_human_num()), (0, 1));
+    }
+
+    #[test]
+    fn truth_prediction_gives_fourteen_features_and_the_prediction_reward() {
+        // A pedestrian walking −x at 2 m/s: at frame f it is at x = 15 − f.
+        let peds = vec![walking("ped", 1, 0..40, 15.0, 0.0, -2.0, 0.0)];
+        let mut cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
+        cfg.reward.danger_penalty = DangerPenalty::SpeedIndependent;
+        let mut e = CrowdEnv::new(cfg, world(peds), None).unwrap();
+        e.reset(0);
+        let o = e.observation();
+        assert_eq!(o.width, 14);
+        // At reset (frame 5) the AV is at x = 5 and the pedestrian at x = 10.
+        assert_eq!(o.row(0)[0..2], [5.0, 0.0]);
+        for k in 1..=6 {
+            assert!((o.row(0)[2 * k] - (5.0 - k as f32)).abs() < 1e-5, "k={k}: {:?}", o.row(0));
+        }
+        // Standing still at x = 5: the pedestrian (x = 9 − k at frame 6 + k) first comes within
+        // 2.3 m of the AV's current position at k = 2 (x = 7): r_pred = −20/2² = −5.
+        let t = e.step([0.0, 0.0]);
+        assert_eq!(t.info, StepInfo::Nothing);
+        close(t.pred_reward, -5.0, 1e-12);
+        close(t.reward, t.env_reward - 5.0, 1e-12);
+    }
+
+    #[test]
+    fn truth_prediction_of_a_vanishing_pedestrian_reproduces_the_hold_bug() {
+        // Pedestrian present until frame 6 only; after one step (frame 6) it is gone at t+1.
+        let peds = vec![standing("ped", 1, 0..7, 14.0, 3.0)];
+        for (fix, want) in [(false, [0.0f32, 0.0]), (true, [14.0, 3.0])] {
+            let mut cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
+            cfg.fixes.truth_hold_current_position = fix;
+            let mut e = CrowdEnv::new(cfg, world(peds.iter().map(|t| standing(t.label, t.id, 0..7, 14.0, 3.0)).collect()), None).unwrap();
+            e.reset(0);
+            e.step([0.0, 0.0]);
+            let f = &e.forecasts()[0];
+            assert_eq!(f.available, [false; HORIZON]);
+            assert_eq!([f.mean[5].x, f.mean[5].y], want, "fix = {fix}");
+        }
+    }
+
+    /// A predictor placing every pedestrian on the AV's current position with a chosen covariance.
+    struct OnTheAv(f32, bool);
+    impl TrajectoryPredictor for OnTheAv {
+        fn name(&self) -> &str {
+            "on-the-av"
+        }
+        fn uncertainty_aware(&self) -> bool {
+            self.1
+        }
+        fn predict(&self, requests: &[PredictionRequest<'_>], out: &mut [Vec<PedestrianForecast>]) {
+            for (r, o) in requests.iter().zip(out.iter_mut()) {
+                o.clear();
+                let p = r.robot_history[HISTORY - 1];
+                for (k, &i) in r.pedestrians.iter().enumerate() {
+                    let mut cov = [nalgebra::Matrix2::identity(); HORIZON];
+                    for (j, c) in cov.iter_mut().enumerate() {
+                        *c = nalgebra::Matrix2::new(self.0, 0.01 * j as f32, 0.01 * j as f32, self.0 * 2.0);
+                    }
+                    let off = k as f32 * 100.0; // only the first pedestrian is on the AV
+                    o.push(PedestrianForecast {
+                        pedestrian: i,
+                        mean: [Vector2::new(p[0] + off, p[1]); HORIZON],
+                        cov,
+                        available: [true; HORIZON],
+                    });
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn uncertainty_aware_layout_and_collision_probability_reward() {
+        let peds = vec![standing("ped", 1, 0..40, 14.0, 0.0)];
+        let cfg = EnvConfig { prediction: PredictionMode::Inferred, uncertainty_aware: true, ..EnvConfig::default() };
+        // Σ = diag(0.5, 1): V_s·N(μ; μ, Σ) = 50.96 / (2π·sqrt(0.5)) ≈ 11.5 > 0.1 → hit at k = 1.
+        let p: Arc<dyn TrajectoryPredictor> = Arc::new(OnTheAv(0.5, true));
+        let mut e = CrowdEnv::new(cfg.clone(), world(peds), Some(p)).unwrap();
+        e.reset(0);
+        let row = e.observation().row(0).to_vec();
+        assert_eq!(row.len(), 42);
+        assert_eq!(row[0..6], [9.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(row[6..18], [0.0; 12]);
+        for k in 0..HORIZON {
+            let c = &row[18 + 4 * k..22 + 4 * k];
+            let off = 0.01 * k as f32;
+            assert_eq!(c, &[0.5, off, off, 1.0], "k = {k}");
+        }
+        close(e.step([0.0, 0.0]).pred_reward, -10.0, 1e-12);
+        // A huge covariance spreads the density below the 10 % threshold: no hit.
+        let p: Arc<dyn TrajectoryPredictor> = Arc::new(OnTheAv(1e4, true));
+        let mut e = CrowdEnv::new(cfg, world(vec![standing("ped", 1, 0..40, 14.0, 0.0)]), Some(p)).unwrap();
+        e.reset(0);
+        assert_eq!(e.step([0.0, 0.0]).pred_reward, 0.0);
+    }
+
+    #[test]
+    fn inferred_mode_checks_its_predictor() {
+        let cfg = EnvConfig { prediction: PredictionMode::Inferred, uncertainty_aware: true, ..EnvConfig::default() };
+        let err = CrowdEnv::new(cfg.clone(), world(vec![]), None).err().unwrap();
+        assert_eq!(err.field, "env.prediction");
+        let p: Arc<dyn TrajectoryPredictor> = Arc::new(OnTheAv(1.0, false));
+        let err = CrowdEnv::new(cfg, world(vec![]), Some(p)).err().unwrap();
+        assert!(err.message.contains("not uncertainty-aware"), "{err}");
+    }
+
+    #[test]
+    fn wrap_to_pi_range() {
+        close(wrap_to_pi(3.0 * std::f64::consts::PI), std::f64::consts::PI, 1e-12);
+        close(wrap_to_pi(-std::f64::consts::PI), std::f64::consts::PI, 1e-12);
+        close(wrap_to_pi(6.0), 6.0 - std::f64::consts::TAU, 1e-12);
+    }
+}

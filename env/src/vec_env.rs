@@ -33,6 +33,9 @@ struct Slot {
     cursor: usize,
     rng: ChaCha8Rng,
     tracker: EpisodeTracker,
+    /// The tracker of the episode that ended this step (its last reward is not final until the
+    /// prediction phase).
+    finishing: Option<EpisodeTracker>,
     pending: Option<Transition>,
     terminal_pos: [f32; 2],
     forecasts: Vec<PedestrianForecast>,
@@ -48,11 +51,12 @@ impl Slot {
         self.order[self.cursor - 1]
     }
 
+    /// Resets to the next scenario; the previous episode's tracker moves to `finishing`.
     fn start_episode(&mut self) {
         let index = self.next_scenario();
         self.env.begin_reset(index);
-        let [px, py, ..] = [self.env.robot().px, self.env.robot().py];
-        self.tracker = EpisodeTracker::new(self.env.scenario().id, [px, py]);
+        let start = [self.env.robot().px, self.env.robot().py];
+        self.finishing = Some(std::mem::replace(&mut self.tracker, EpisodeTracker::new(self.env.scenario().id, start)));
     }
 }
 
@@ -90,11 +94,12 @@ impl VecEnv {
             let mut order: Vec<usize> = (0..scenarios.len()).collect();
             order.shuffle(&mut rng);
             let tracker = EpisodeTracker::new(0, [0.0; 2]);
-            slots.push(Slot { env, order, cursor: 0, rng, tracker, pending: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
+            slots.push(Slot { env, order, cursor: 0, rng, tracker, finishing: None, pending: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
         }
         let predictor = slots[0].env.predictor().cloned();
         let mut v = VecEnv { slots, predictor, pool, results: Vec::with_capacity(n) };
         v.pool.install(|| v.slots.par_iter_mut().for_each(Slot::start_episode));
+        v.slots.iter_mut().for_each(|s| s.finishing = None);
         v.predict_and_observe();
         Ok(v)
     }
@@ -143,11 +148,7 @@ impl VecEnv {
         for slot in &mut self.slots {
             let t = slot.pending.take().expect("stepped");
             let episode = if t.done {
-                let mut finished = std::mem::replace(&mut slot.tracker, EpisodeTracker::new(0, [0.0; 2]));
-                let r = finished.record(&t, slot.terminal_pos, 0.0);
-                let [px, py] = [slot.env.robot().px, slot.env.robot().py];
-                slot.tracker = EpisodeTracker::new(slot.env.scenario().id, [px, py]);
-                r
+                slot.finishing.take().expect("a finished episode has its tracker").record(&t, slot.terminal_pos, 0.0)
             } else {
                 slot.tracker.record(&t, slot.terminal_pos, 0.0)
             };
@@ -178,5 +179,117 @@ impl VecEnv {
                 }
             })
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use super::*;
+    use crate::config::PredictionMode;
+    use crate::prediction::{PredictionRequest, TruthPredictor};
+    use crate::testkit::{scenarios, standing, walking};
+
+    fn list() -> Arc<Vec<Arc<Scenario>>> {
+        let mut tracks: Vec<_> = (0..5).map(|k| walking("car", 1116 + k, 0..(12 + 2 * k), 0.0, 10.0 * k as f32, 2.0, 0.0)).collect();
+        tracks.push(standing("ped", 1, 0..30, 9.0, 0.5));
+        scenarios(&tracks)
+    }
+
+    fn episode_order(seed: u64) -> Vec<Vec<usize>> {
+        let mut v = VecEnv::new(&EnvConfig::default(), list(), None, 3, 2, seed).unwrap();
+        let mut seen = vec![Vec::new(); 3];
+        for _ in 0..200 {
+            let out = v.step(&[[0.6, 0.0]; 3]).to_vec();
+            for (i, r) in out.iter().enumerate() {
+                if let Some(ep) = &r.episode {
+                    seen[i].push(ep.scenario);
+                }
+            }
+        }
+        seen
+    }
+
+    #[test]
+    fn auto_reset_and_seeded_reproducible_shuffles() {
+        let a = episode_order(7);
+        assert_eq!(a, episode_order(7));
+        assert_ne!(a, episode_order(8));
+        assert_ne!(a[0], a[1], "envs get different orders");
+        // Every scenario is used once per pass through the list.
+        let mut first: Vec<usize> = a[0][..5].to_vec();
+        first.sort();
+        assert_eq!(first, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn episode_records_match_a_single_env_run() {
+        let mut v = VecEnv::new(&EnvConfig::default(), list(), None, 1, 1, 3).unwrap();
+        let index = v.env(0).scenarios().iter().position(|s| s.id == v.env(0).scenario().id).unwrap();
+        let mut single = CrowdEnv::new(EnvConfig::default(), list(), None).unwrap();
+        let mut goal_seek = crate::GoalSeek { speed_fraction: 0.6 };
+        let want = crate::run_episode(&mut single, &mut goal_seek, index, |_| {});
+        let got = loop {
+            let a = crate::Planner::act(&mut goal_seek, v.env(0));
+            if let Some(ep) = v.step(&[a])[0].episode.clone() {
+                break ep;
+            }
+        };
+        assert_eq!((got.scenario, got.outcome, got.steps), (want.scenario, want.outcome, want.steps));
+        assert_eq!(got.path_length_m, want.path_length_m);
+        assert_eq!(got.episode_reward, want.episode_reward);
+    }
+
+    /// Counts calls and requests; delegates to the truth predictor.
+    struct Counting(AtomicUsize, AtomicUsize);
+    impl TrajectoryPredictor for Counting {
+        fn name(&self) -> &str {
+            "counting"
+        }
+        fn uncertainty_aware(&self) -> bool {
+            false
+        }
+        fn predict(&self, r: &[PredictionRequest<'_>], out: &mut [Vec<PedestrianForecast>]) {
+            self.0.fetch_add(1, Ordering::SeqCst);
+            self.1.fetch_add(r.len(), Ordering::SeqCst);
+            TruthPredictor::default().predict(r, out)
+        }
+    }
+
+    #[test]
+    fn one_batched_predictor_call_per_step() {
+        let cfg = EnvConfig { prediction: PredictionMode::Inferred, ..EnvConfig::default() };
+        let p = Arc::new(Counting(AtomicUsize::new(0), AtomicUsize::new(0)));
+        let dynp: Arc<dyn TrajectoryPredictor> = p.clone();
+        let mut v = VecEnv::new(&cfg, list(), Some(dynp), 4, 2, 1).unwrap();
+        for _ in 0..10 {
+            v.step(&[[0.3, 0.0]; 4]);
+        }
+        assert_eq!(p.0.load(Ordering::SeqCst), 11, "one call at construction + one per step");
+        assert_eq!(p.1.load(Ordering::SeqCst), 44);
+        assert_eq!(v.env(0).observation().width, 14);
+    }
+
+    #[test]
+    fn terminal_prediction_reward_comes_from_the_next_episode_unless_fixed() {
+        // A pedestrian crossing the start (x = 5) upwards: from every reset it is predicted 2 m from
+        // the AV at k = 3 (r_pred = −2.5); at the timeout it is far away (r_pred = 0).
+        let tracks = vec![walking("car", 1116, 0..12, 0.0, 0.0, 2.0, 0.0), walking("ped", 1, 0..40, 5.0, -10.0, 0.0, 2.0)];
+        for (fix, want) in [(false, -2.5), (true, 0.0)] {
+            let mut cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
+            cfg.fixes.terminal_prediction_reward_from_terminal_state = fix;
+            let mut v = VecEnv::new(&cfg, scenarios(&tracks), None, 1, 1, 0).unwrap();
+            // Drive backwards, away from the goal, until the timeout.
+            let t = loop {
+                let r = v.step(&[[-0.2, 0.0]])[0].clone();
+                if r.transition.done {
+                    break r.transition;
+                }
+            };
+            assert_eq!(t.info, crate::StepInfo::Timeout);
+            assert_eq!(t.pred_reward, want, "fix = {fix}");
+            assert_eq!(t.reward, t.env_reward + want);
+        }
     }
 }

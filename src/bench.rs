@@ -1,0 +1,128 @@
+//! `crowdnav bench`: throughput measurements printed as tables or JSON.
+
+use std::path::Path;
+use std::time::Instant;
+
+use crowdnav_env::{CrowdEnv, EnvConfig, GoalSeek, Planner, Split, VecEnv, scenario_list};
+use serde::Serialize;
+
+use crate::config::{Config, load_scenarios};
+use crate::output::{Format, print_table};
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Env steps per second without a predictor: one env on one thread, then a VecEnv on N threads.
+    /// A goal-seek driver (0.8 v_max) supplies the actions; episodes auto-reset over the train split.
+    Env(EnvArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EnvArgs {
+    /// Worker threads of the VecEnv (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Environments in the VecEnv.
+    #[arg(long, default_value_t = 64)]
+    envs: usize,
+    /// Env steps to time in each measurement.
+    #[arg(long, default_value_t = 400_000)]
+    steps: usize,
+    /// TOML config (its [env] section; e.g. prediction = "truth" for the 14-wide observation).
+    #[arg(long, value_name = "FILE")]
+    config: Option<std::path::PathBuf>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+}
+
+#[derive(Serialize)]
+struct Measurement {
+    steps: usize,
+    seconds: f64,
+    steps_per_s: f64,
+    threads: usize,
+    envs: usize,
+}
+
+#[derive(Serialize)]
+struct EnvReport {
+    benchmark: &'static str,
+    prediction: &'static str,
+    observation_width: usize,
+    /// The VecEnv figure (all threads).
+    steps_per_s: f64,
+    threads: usize,
+    single_env: Measurement,
+    vec_env: Measurement,
+    /// vec_env / single_env steps per second.
+    speedup: f64,
+}
+
+pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
+    match cmd {
+        Command::Env(args) => bench_env(args, data),
+    }
+}
+
+fn bench_env(args: EnvArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let cfg: EnvConfig = Config::load(args.config.as_deref())?.env;
+    anyhow::ensure!(
+        cfg.prediction != crowdnav_env::PredictionMode::Inferred,
+        "bench env measures the simulator alone; use a config without an inferred predictor"
+    );
+    let set = load_scenarios(data, &cfg)?;
+    let list = scenario_list(&set, Some(Split::Train));
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut driver = GoalSeek { speed_fraction: 0.8 };
+
+    let mut env = CrowdEnv::new(cfg.clone(), list.clone(), None)?;
+    let mut next = 0usize;
+    env.reset(next);
+    let t0 = Instant::now();
+    for _ in 0..args.steps {
+        let a = driver.act(&env);
+        if env.step(a).done {
+            next = (next + 1) % list.len();
+            env.reset(next);
+        }
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let single = Measurement { steps: args.steps, seconds: secs, steps_per_s: args.steps as f64 / secs, threads: 1, envs: 1 };
+
+    let mut venv = VecEnv::new(&cfg, list, None, args.envs, threads, 1)?;
+    let rounds = args.steps.div_ceil(args.envs);
+    let mut actions = vec![[0.0f32; 2]; args.envs];
+    let t0 = Instant::now();
+    for _ in 0..rounds {
+        for (a, e) in actions.iter_mut().zip(venv.envs()) {
+            *a = driver.act(e);
+        }
+        venv.step(&actions);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let n = rounds * args.envs;
+    let vec = Measurement { steps: n, seconds: secs, steps_per_s: n as f64 / secs, threads, envs: args.envs };
+    let report = EnvReport {
+        benchmark: "env",
+        prediction: cfg.prediction.name(),
+        observation_width: cfg.features_per_pedestrian(),
+        steps_per_s: vec.steps_per_s,
+        threads,
+        speedup: vec.steps_per_s / single.steps_per_s,
+        single_env: single,
+        vec_env: vec,
+    };
+    match args.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
+        Format::Table => {
+            let row = |name: &str, m: &Measurement| {
+                vec![name.to_string(), m.threads.to_string(), m.envs.to_string(), m.steps.to_string(), format!("{:.0}", m.steps_per_s)]
+            };
+            print_table(
+                &["measurement", "threads", "envs", "steps", "steps/s"],
+                &[row("single env", &report.single_env), row("vec env", &report.vec_env)],
+            );
+            println!("speed-up {:.2}x on {} threads, observation width {}", report.speedup, threads, report.observation_width);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,42 @@
+//! The TOML configuration file shared by the subcommands, and the dataset loading every command
+//! starts with.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use crowdnav_env::{EnvConfig, ScenarioSet, data_dir};
+use serde::{Deserialize, Serialize};
+
+/// A crowdnav config file. Every section is optional; missing fields take the paper's defaults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub env: EnvConfig,
+}
+
+impl Config {
+    /// Reads `path` (or the defaults when None), rejecting unknown fields and invalid values with
+    /// the field's name.
+    pub fn load(path: Option<&Path>) -> anyhow::Result<Config> {
+        let Some(path) = path else { return Ok(Config::default()) };
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        let cfg: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        cfg.env.validate().with_context(|| format!("{}", path.display()))?;
+        Ok(cfg)
+    }
+}
+
+/// The located `hbs.csv`.
+pub fn dataset_path(data: Option<&Path>) -> anyhow::Result<PathBuf> {
+    let dir = data_dir::locate(data).map_err(anyhow::Error::msg)?;
+    Ok(dir.join(data_dir::HBS_FILE))
+}
+
+/// Loads the dataset and extracts the scenarios.
+pub fn load_scenarios(data: Option<&Path>, env: &EnvConfig) -> anyhow::Result<ScenarioSet> {
+    let path = dataset_path(data)?;
+    let t0 = std::time::Instant::now();
+    let set = crowdnav_env::load_scenarios(&path, env)?;
+    tracing::debug!("loaded {} scenarios from {} in {:.0} ms", set.scenarios.len(), path.display(), t0.elapsed().as_secs_f64() * 1e3);
+    Ok(set)
+}
