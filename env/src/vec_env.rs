@@ -18,6 +18,10 @@ use crate::prediction::{PedestrianForecast, TrajectoryPredictor};
 use crate::scenario::Scenario;
 use crate::sim::{Action, CrowdEnv, Transition};
 
+/// An env step costs about a microsecond: hand rayon a few envs per task so that scheduling does
+/// not dominate.
+const MIN_ENVS_PER_TASK: usize = 4;
+
 /// One env's result of a vector step. After a terminal step the env has already been reset and
 /// its observation is the next episode's first one (gym's convention).
 #[derive(Debug, Clone)]
@@ -124,8 +128,9 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[Action]) -> &[VecStep] {
         assert_eq!(actions.len(), self.slots.len(), "one action per env");
         let predictor = self.predictor.clone();
+        let batched = predictor.is_some();
         self.pool.install(|| {
-            self.slots.par_iter_mut().zip(actions).for_each(|(slot, &a)| {
+            self.slots.par_iter_mut().zip(actions).with_min_len(MIN_ENVS_PER_TASK).for_each(|(slot, &a)| {
                 let mut t = slot.env.advance(a);
                 slot.terminal_pos = [slot.env.robot().px, slot.env.robot().py];
                 if t.done {
@@ -140,10 +145,16 @@ impl VecEnv {
                     }
                     slot.start_episode();
                 }
+                if !batched {
+                    // Without a predictor there is nothing to batch: observe in the same pass.
+                    slot.env.observe(None);
+                }
                 slot.pending = Some(t);
             })
         });
-        self.predict_and_observe();
+        if batched {
+            self.predict_and_observe();
+        }
         self.results.clear();
         for slot in &mut self.slots {
             let t = slot.pending.take().expect("stepped");
@@ -168,7 +179,7 @@ impl VecEnv {
         }
         let has_predictor = self.predictor.is_some();
         self.pool.install(|| {
-            self.slots.par_iter_mut().zip(out).for_each(|(slot, f)| {
+            self.slots.par_iter_mut().zip(out).with_min_len(MIN_ENVS_PER_TASK).for_each(|(slot, f)| {
                 let r = slot.env.observe(has_predictor.then_some(f));
                 if let Some(t) = slot.pending.as_mut() {
                     let from_terminal = slot.env.config().fixes.terminal_prediction_reward_from_terminal_state;

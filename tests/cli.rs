@@ -1,0 +1,166 @@
+//! The `crowdnav` binary as a user runs it: JSON contracts other tools rely on, the published
+//! Human-Driver row, and clear errors for bad input.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn data_dir() -> PathBuf {
+    std::env::var_os("CROWDNAV_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+}
+
+fn crowdnav(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(args)
+        .env("CROWDNAV_DATA_DIR", data_dir())
+        .env("CROWDNAV_LOG", "warn")
+        .output()
+        .expect("the binary runs")
+}
+
+fn ok_json(args: &[&str]) -> serde_json::Value {
+    let out = crowdnav(args);
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{args:?}: not JSON ({e})"))
+}
+
+fn fails_with(args: &[&str], needle: &str) {
+    let out = crowdnav(args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{args:?} should fail");
+    assert!(err.contains(needle), "{args:?}: stderr does not mention `{needle}`:\n{err}");
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("crowdnav-cli-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn scenarios_json_lists_the_authors_splits_and_exclusions() {
+    let all = ok_json(&["scenarios", "--format", "json"]);
+    let all = all.as_array().unwrap();
+    assert_eq!(all.len(), 301);
+    let count = |s: &str| all.iter().filter(|e| e["split"] == s).count();
+    assert_eq!((count("validation"), count("train"), count("test")), (48, 195, 58));
+    let first_test = all.iter().find(|e| e["split"] == "test").unwrap();
+    assert_eq!(first_test["id"], 248);
+    assert_eq!(first_test["vehicle_id"], 1364);
+    assert_eq!(first_test["length_frames"], 34);
+    assert_eq!(first_test["time_limit_s"], (34.0 + 25.0) * 0.5);
+    let excluded = ok_json(&["scenarios", "--excluded", "--format", "json"]);
+    let excluded = excluded.as_array().unwrap();
+    assert_eq!(excluded.len(), 30);
+    assert!(excluded.iter().all(|e| e["reason"].as_str().is_some_and(|r| !r.is_empty())));
+    let test = ok_json(&["scenarios", "--split", "test", "--format", "json"]);
+    assert_eq!(test.as_array().unwrap().len(), 58);
+}
+
+#[test]
+fn eval_human_driver_prints_the_published_row_and_the_episodes_csv() {
+    let dir = temp_dir("eval");
+    let csv = dir.join("episodes.csv");
+    let s = ok_json(&["eval", "--planner", "human-driver", "--split", "test", "--format", "json", "--episodes-csv", csv.to_str().unwrap()]);
+    assert_eq!(s["planner"], "human-driver");
+    assert_eq!(s["split"], "test");
+    assert_eq!(s["episodes"], 58);
+    assert_eq!(s["success_rate"], 1.0);
+    assert_eq!(s["collision_rate"], 0.0);
+    assert_eq!(s["timeout_rate"], 0.0);
+    let two = |k: &str| format!("{:.2}±{:.2}", s[k]["mean"].as_f64().unwrap(), s[k]["std"].as_f64().unwrap());
+    assert_eq!(two("nav_time_s"), "16.10±5.57");
+    assert_eq!(two("path_length_m"), "45.83±6.59");
+    assert_eq!(two("intrusion_ratio_pct"), "2.54±3.93");
+    assert_eq!(two("intrusion_min_dist_m"), "0.62±0.29");
+    assert_eq!(two("intrusion_speed_mps"), "2.07±1.66");
+    assert!(s["step_compute_time_s"]["mean"].as_f64().unwrap() > 0.0);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward"
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 58);
+    assert_eq!(rows[0][0], "248");
+    assert_eq!(rows[0][1], "success");
+    assert_eq!(rows[0][2], "28");
+    // Scenario 248 has one intrusion step in 28: 3.57 %.
+    assert_eq!(rows[0][5], "1");
+    assert!(rows[0][6].starts_with("3.57"));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn eval_table_and_goal_seek_work() {
+    let out = crowdnav(&["eval", "--planner", "goal-seek", "--speed-fraction", "0.8", "--split", "test"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("goal-seek") && text.contains("0.55") && text.contains("13.81±3.96"), "{text}");
+    let s = ok_json(&["eval", "--planner", "goal-seek", "--prediction", "truth", "--split", "validation", "--format", "json"]);
+    assert_eq!(s["episodes"], 48);
+}
+
+#[test]
+fn bad_config_names_the_field_and_the_allowed_values() {
+    let dir = temp_dir("config");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[env]\nprediction = \"oracle\"\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "unknown variant `oracle`");
+    std::fs::write(&bad, "[env.robot]\nv_max = 3.0\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "v_max");
+    std::fs::write(&bad, "[env]\ntime_step = 0.25\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "env.time_step");
+    fails_with(&["eval", "--planner", "goal-seek", "--speed-fraction", "3"], "--speed-fraction");
+    fails_with(&["eval", "--planner", "teleport"], "invalid value 'teleport'");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn malformed_dataset_is_reported_with_file_and_line() {
+    let dir = temp_dir("csv");
+    std::fs::write(
+        dir.join("hbs.csv"),
+        "frame_id,agent_id,pos_x,pos_y,label,scene_id,timestamp,vel_x,vel_y\n0,1,1.0,2.0,ped,0,0.0,0,0\n1,1,oops,2.0,ped,0,0.5,0,0\n",
+    )
+    .unwrap();
+    let d = dir.to_str().unwrap();
+    fails_with(&["--data", d, "scenarios"], "hbs.csv:3: column `pos_x`: `oops` is not a finite number");
+    fails_with(&["--data", "/nonexistent/dir", "scenarios"], "--data /nonexistent/dir: no hbs.csv there");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn data_path_verifies_the_checksum() {
+    let out = crowdnav(&["data", "path"]);
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).trim().ends_with("hbs.csv"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("sha256 ok"));
+}
+
+#[test]
+fn bench_env_prints_json() {
+    let b = ok_json(&["bench", "env", "--steps", "3000", "--envs", "8", "--threads", "2", "--format", "json"]);
+    assert_eq!(b["threads"], 2);
+    assert_eq!(b["observation_width"], 2);
+    assert!(b["steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(b["single_env"]["steps_per_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn every_command_has_help() {
+    for args in [
+        vec!["--help"],
+        vec!["scenarios", "--help"],
+        vec!["eval", "--help"],
+        vec!["render", "--help"],
+        vec!["bench", "env", "--help"],
+        vec!["data", "fetch", "--help"],
+    ] {
+        let out = crowdnav(&args);
+        assert!(out.status.success(), "{args:?}");
+        assert!(String::from_utf8_lossy(&out.stdout).contains("Usage"), "{args:?}");
+    }
+}
