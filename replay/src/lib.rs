@@ -1,0 +1,312 @@
+//! `crowdnav-replay`: where rollout chunks wait between the actors and the learner.
+//!
+//! Every chunk is decoded and checked before it is stored (admission): sizes, shapes, finite
+//! values, the policy-version lag, the sender's incarnation and sequence. A rejected chunk is
+//! counted by reason, logged once per sender and reason, and never reaches the optimizer. The
+//! store holds whole env sequences and hands the learner batches of them; its capacity is bounded,
+//! and a full store makes the ingest loop stop reading (the transport then pushes back on actors).
+
+use std::collections::{HashMap, HashSet, VecDeque};
+
+use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, WireError, tensor};
+use serde::Serialize;
+
+/// What the learner accepts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdmissionConfig {
+    /// Rollout length T every chunk must have.
+    pub steps: usize,
+    /// Features per pedestrian row D.
+    pub spatial_width: usize,
+    /// Pedestrian slots of the observation (an upper bound on S).
+    pub max_slots: usize,
+    /// GRU state width.
+    pub hidden: usize,
+    /// Largest encoded chunk accepted, bytes.
+    pub max_chunk_bytes: usize,
+    /// Versions a chunk may lag the learner: 0 in sync mode (exact PPO).
+    pub max_policy_lag: u64,
+    /// Largest number of envs in one chunk.
+    pub max_envs: usize,
+    /// Chunks held at most; `is_full` tells the ingest loop to wait.
+    pub capacity: usize,
+}
+
+/// One admitted chunk, decoded into flat arrays (shapes in the proto's comments).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rollout {
+    pub actor_id: String,
+    pub incarnation: u64,
+    pub sequence: u64,
+    pub policy_version: u64,
+    pub steps: usize,
+    pub envs: usize,
+    /// Pedestrian slots carried per observation (max visible in the chunk).
+    pub slots: usize,
+    pub robot: Vec<f32>,
+    pub spatial: Vec<f32>,
+    pub visible: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    pub values: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub masks: Vec<f32>,
+    pub timeouts: Vec<f32>,
+    pub next_values: Vec<f32>,
+    pub hidden: Vec<f32>,
+    pub episodes: Vec<EpisodeStats>,
+}
+
+/// Why a chunk was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Reject {
+    #[error("{bytes} bytes, over the {limit} byte limit")]
+    Oversized { bytes: usize, limit: usize },
+    #[error("malformed: {0}")]
+    Malformed(String),
+    #[error("non-finite value in `{0}`")]
+    NonFinite(&'static str),
+    #[error("policy version {version} is stale (learner at {current}, max lag {max_lag})")]
+    Stale { version: u64, current: u64, max_lag: u64 },
+    #[error("policy version {version} is ahead of the learner ({current})")]
+    FromTheFuture { version: u64, current: u64 },
+    #[error("incarnation {got} is older than {current}: a restarted actor's leftovers")]
+    OldIncarnation { got: u64, current: u64 },
+    #[error("sequence {got} already seen (last {last})")]
+    Duplicate { got: u64, last: u64 },
+}
+
+impl Reject {
+    /// A short stable name for counters and metrics.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Reject::Oversized { .. } => "oversized",
+            Reject::Malformed(_) => "malformed",
+            Reject::NonFinite(_) => "non_finite",
+            Reject::Stale { .. } => "stale",
+            Reject::FromTheFuture { .. } => "future_version",
+            Reject::OldIncarnation { .. } => "old_incarnation",
+            Reject::Duplicate { .. } => "duplicate",
+        }
+    }
+}
+
+impl From<WireError> for Reject {
+    fn from(e: WireError) -> Reject {
+        Reject::Malformed(e.to_string())
+    }
+}
+
+/// Counters the learner reports.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ReplayStats {
+    pub accepted: u64,
+    pub accepted_env_steps: u64,
+    pub rejected: HashMap<String, u64>,
+    pub dropped_stale: u64,
+    pub queue_depth: usize,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Sender {
+    incarnation: u64,
+    last_sequence: Option<u64>,
+}
+
+/// The rollout store.
+#[derive(Debug)]
+pub struct ReplayStore {
+    cfg: AdmissionConfig,
+    version: u64,
+    queue: VecDeque<Rollout>,
+    senders: HashMap<String, Sender>,
+    logged: HashSet<(String, &'static str)>,
+    stats: ReplayStats,
+}
+
+impl ReplayStore {
+    pub fn new(cfg: AdmissionConfig) -> ReplayStore {
+        ReplayStore { cfg, version: 0, queue: VecDeque::new(), senders: HashMap::new(), logged: HashSet::new(), stats: ReplayStats::default() }
+    }
+
+    pub fn config(&self) -> &AdmissionConfig {
+        &self.cfg
+    }
+
+    /// The learner's current policy version. Chunks now lagging more than allowed are dropped.
+    pub fn set_version(&mut self, version: u64) {
+        self.version = version;
+        let max_lag = self.cfg.max_policy_lag;
+        let before = self.queue.len();
+        self.queue.retain(|r| version.saturating_sub(r.policy_version) <= max_lag);
+        self.stats.dropped_stale += (before - self.queue.len()) as u64;
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    pub fn is_full(&self) -> bool {
+        self.queue.len() >= self.cfg.capacity
+    }
+
+    pub fn len(&self) -> usize {
+        self.queue.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.queue.is_empty()
+    }
+
+    /// Envs (whole sequences) waiting.
+    pub fn envs_waiting(&self) -> usize {
+        self.queue.iter().map(|r| r.envs).sum()
+    }
+
+    pub fn stats(&self) -> ReplayStats {
+        ReplayStats { queue_depth: self.queue.len(), ..self.stats.clone() }
+    }
+
+    /// Decodes, checks and stores an encoded chunk from `source` (e.g. its zenoh key).
+    pub fn admit_bytes(&mut self, source: &str, bytes: &[u8]) -> Result<(), Reject> {
+        let result = self.check_bytes(bytes).and_then(|r| self.check_sender(r));
+        match result {
+            Ok(r) => {
+                self.stats.accepted += 1;
+                self.stats.accepted_env_steps += (r.steps * r.envs) as u64;
+                self.queue.push_back(r);
+                Ok(())
+            }
+            Err(e) => {
+                *self.stats.rejected.entry(e.kind().to_string()).or_default() += 1;
+                if self.logged.insert((source.to_string(), e.kind())) {
+                    tracing::warn!("rejected a rollout chunk from {source}: {e} (further `{}` rejects from it are counted, not logged)", e.kind());
+                }
+                Err(e)
+            }
+        }
+    }
+
+    fn check_bytes(&self, bytes: &[u8]) -> Result<Rollout, Reject> {
+        if bytes.len() > self.cfg.max_chunk_bytes {
+            return Err(Reject::Oversized { bytes: bytes.len(), limit: self.cfg.max_chunk_bytes });
+        }
+        let c = RolloutChunk::decode(bytes).map_err(|e| Reject::Malformed(format!("undecodable: {e}")))?;
+        let (t, b) = (c.steps as usize, c.envs as usize);
+        if t != self.cfg.steps {
+            return Err(Reject::Malformed(format!("{t} steps, the learner trains on {}", self.cfg.steps)));
+        }
+        if b == 0 || b > self.cfg.max_envs {
+            return Err(Reject::Malformed(format!("{b} envs, allowed 1..={}", self.cfg.max_envs)));
+        }
+        if c.actor_id.is_empty() || c.actor_id.len() > 128 {
+            return Err(Reject::Malformed("actor id must have 1 to 128 bytes".into()));
+        }
+        let spatial_dims = c.spatial.as_ref().map(|s| s.dims()).unwrap_or_default();
+        let slots = match spatial_dims.as_slice() {
+            [tt, bb, s, d] if *tt == t && *bb == b && *d == self.cfg.spatial_width && (1..=self.cfg.max_slots).contains(s) => *s,
+            other => {
+                return Err(Reject::Malformed(format!(
+                    "spatial shape {other:?}, expected [{t}, {b}, 1..={}, {}]",
+                    self.cfg.max_slots, self.cfg.spatial_width
+                )));
+            }
+        };
+        let d = self.cfg.spatial_width;
+        let r = Rollout {
+            robot: tensor(&c.robot, "robot", &[t, b, 9])?,
+            spatial: tensor(&c.spatial, "spatial", &[t, b, slots, d])?,
+            visible: tensor(&c.visible, "visible", &[t, b])?,
+            actions: tensor(&c.actions, "actions", &[t, b, 2])?,
+            log_probs: tensor(&c.log_probs, "log_probs", &[t, b])?,
+            values: tensor(&c.values, "values", &[t, b])?,
+            rewards: tensor(&c.rewards, "rewards", &[t, b])?,
+            masks: tensor(&c.masks, "masks", &[t + 1, b])?,
+            timeouts: tensor(&c.timeouts, "timeouts", &[t, b])?,
+            next_values: tensor(&c.next_values, "next_values", &[b])?,
+            hidden: tensor(&c.hidden, "hidden", &[b, self.cfg.hidden])?,
+            actor_id: c.actor_id,
+            incarnation: c.incarnation,
+            sequence: c.sequence,
+            policy_version: c.policy_version,
+            steps: t,
+            envs: b,
+            slots,
+            episodes: c.episodes,
+        };
+        let fields: [(&'static str, &[f32]); 11] = [
+            ("robot", &r.robot),
+            ("spatial", &r.spatial),
+            ("visible", &r.visible),
+            ("actions", &r.actions),
+            ("log_probs", &r.log_probs),
+            ("values", &r.values),
+            ("rewards", &r.rewards),
+            ("masks", &r.masks),
+            ("timeouts", &r.timeouts),
+            ("next_values", &r.next_values),
+            ("hidden", &r.hidden),
+        ];
+        for (name, v) in fields {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(Reject::NonFinite(name));
+            }
+        }
+        if r.visible.iter().any(|&n| n < 1.0 || n > slots as f32 || n.fract() != 0.0) {
+            return Err(Reject::Malformed(format!("visible counts must be integers in 1..={slots}")));
+        }
+        if r.masks.iter().chain(&r.timeouts).any(|&m| m != 0.0 && m != 1.0) {
+            return Err(Reject::Malformed("masks and timeouts must be 0 or 1".into()));
+        }
+        if r.policy_version > self.version {
+            return Err(Reject::FromTheFuture { version: r.policy_version, current: self.version });
+        }
+        if self.version - r.policy_version > self.cfg.max_policy_lag {
+            return Err(Reject::Stale { version: r.policy_version, current: self.version, max_lag: self.cfg.max_policy_lag });
+        }
+        Ok(r)
+    }
+
+    /// Incarnation and sequence bookkeeping: a restarted actor (new incarnation) replaces its old
+    /// self, whose queued chunks are dropped; replays and reorders within an incarnation are refused.
+    fn check_sender(&mut self, r: Rollout) -> Result<Rollout, Reject> {
+        let known = self.senders.get(&r.actor_id).copied();
+        match known {
+            Some(s) if r.incarnation < s.incarnation => Err(Reject::OldIncarnation { got: r.incarnation, current: s.incarnation }),
+            Some(s) if r.incarnation == s.incarnation => match s.last_sequence {
+                Some(last) if r.sequence <= last => Err(Reject::Duplicate { got: r.sequence, last }),
+                _ => {
+                    self.senders.insert(r.actor_id.clone(), Sender { incarnation: r.incarnation, last_sequence: Some(r.sequence) });
+                    Ok(r)
+                }
+            },
+            _ => {
+                if known.is_some() {
+                    tracing::info!("actor {} restarted (incarnation {}); dropping its queued chunks", r.actor_id, r.incarnation);
+                    self.queue.retain(|q| q.actor_id != r.actor_id);
+                }
+                self.senders.insert(r.actor_id.clone(), Sender { incarnation: r.incarnation, last_sequence: Some(r.sequence) });
+                Ok(r)
+            }
+        }
+    }
+
+    /// Takes chunks, oldest first, until they hold at least `min_envs` env sequences of policy
+    /// versions within the lag limit; None (and nothing taken) if there are not enough yet.
+    pub fn take_batch(&mut self, min_envs: usize) -> Option<Vec<Rollout>> {
+        if self.envs_waiting() < min_envs {
+            return None;
+        }
+        let mut out = Vec::new();
+        let mut envs = 0;
+        while envs < min_envs {
+            let r = self.queue.pop_front().expect("counted above");
+            envs += r.envs;
+            out.push(r);
+        }
+        Some(out)
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,132 @@
+use crowdnav_proto::{Message, RolloutChunk, Tensor};
+
+use super::*;
+
+const T: usize = 3;
+const D: usize = 2;
+const H: usize = 4;
+
+fn cfg() -> AdmissionConfig {
+    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4 }
+}
+
+fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -> RolloutChunk {
+    let s = 2;
+    let f = |shape: &[usize], v: f32| Tensor::from_f32(shape, &vec![v; shape.iter().product()]);
+    RolloutChunk {
+        actor_id: actor.into(),
+        incarnation,
+        sequence,
+        policy_version: version,
+        steps: T as u32,
+        envs: b as u32,
+        robot: Some(f(&[T, b, 9], 0.5)),
+        spatial: Some(f(&[T, b, s, D], 1.0)),
+        visible: Some(f(&[T, b], 2.0)),
+        actions: Some(f(&[T, b, 2], 0.1)),
+        log_probs: Some(f(&[T, b], -1.0)),
+        values: Some(f(&[T, b], 0.0)),
+        rewards: Some(f(&[T, b], 1.0)),
+        masks: Some(f(&[T + 1, b], 1.0)),
+        timeouts: Some(f(&[T, b], 0.0)),
+        next_values: Some(f(&[b], 0.0)),
+        hidden: Some(f(&[b, H], 0.0)),
+        episodes: vec![],
+        hmac: Default::default(),
+    }
+}
+
+fn admit(store: &mut ReplayStore, c: &RolloutChunk) -> Result<(), Reject> {
+    store.admit_bytes("test", &c.encode_to_vec())
+}
+
+#[test]
+fn a_good_chunk_is_admitted_decoded_and_batched() {
+    let mut s = ReplayStore::new(cfg());
+    admit(&mut s, &chunk("a", 1, 0, 0, 2)).unwrap();
+    admit(&mut s, &chunk("b", 1, 0, 0, 3)).unwrap();
+    assert_eq!(s.envs_waiting(), 5);
+    assert!(s.take_batch(6).is_none());
+    let batch = s.take_batch(5).unwrap();
+    assert_eq!(batch.len(), 2);
+    assert_eq!(batch[0].slots, 2);
+    assert_eq!(batch[1].spatial.len(), T * 3 * 2 * D);
+    assert_eq!(s.stats().accepted_env_steps, (T * 5) as u64);
+    assert!(s.is_empty());
+}
+
+#[test]
+fn every_kind_of_bad_chunk_is_rejected_and_counted() {
+    let mut s = ReplayStore::new(cfg());
+    s.set_version(2);
+    let good = chunk("a", 1, 0, 2, 2);
+    let mut cases: Vec<(RolloutChunk, &str)> = Vec::new();
+    let mut c = good.clone();
+    c.rewards.as_mut().unwrap().data = Tensor::from_f32(&[T, 2], &[1.0, f32::NAN, 0.0, 0.0, 0.0, 0.0]).data;
+    cases.push((c, "non_finite"));
+    let mut c = good.clone();
+    c.actions = Some(Tensor::from_f32(&[T, 2, 3], &[0.0; T * 6]));
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.values.as_mut().unwrap().data = vec![0u8; 5].into();
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.steps = 4;
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.visible = Some(Tensor::from_f32(&[T, 2], &[3.0; T * 2]));
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.masks = Some(Tensor::from_f32(&[T + 1, 2], &[0.5; (T + 1) * 2]));
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.hidden = None;
+    cases.push((c, "malformed"));
+    cases.push((chunk("a", 1, 0, 1, 2), "stale"));
+    cases.push((chunk("a", 1, 0, 3, 2), "future_version"));
+    for (c, kind) in &cases {
+        let e = admit(&mut s, c).unwrap_err();
+        assert_eq!(e.kind(), *kind, "{e}");
+    }
+    let e = s.admit_bytes("x", &[0xff; 16]).unwrap_err();
+    assert_eq!(e.kind(), "malformed");
+    let mut small = cfg();
+    small.max_chunk_bytes = 100;
+    let e = ReplayStore::new(small).admit_bytes("x", &good.encode_to_vec()).unwrap_err();
+    assert_eq!(e.kind(), "oversized");
+    assert!(s.is_empty(), "nothing bad was stored");
+    assert_eq!(s.stats().rejected["malformed"], 7);
+    assert_eq!(s.stats().rejected["stale"], 1);
+    admit(&mut s, &good).unwrap();
+}
+
+#[test]
+fn sequences_and_incarnations() {
+    let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 5, ..cfg() });
+    s.set_version(1);
+    admit(&mut s, &chunk("a", 7, 0, 1, 1)).unwrap();
+    admit(&mut s, &chunk("a", 7, 1, 1, 1)).unwrap();
+    assert_eq!(admit(&mut s, &chunk("a", 7, 1, 1, 1)).unwrap_err().kind(), "duplicate");
+    // The actor restarts: its queued chunks of the old incarnation go.
+    admit(&mut s, &chunk("a", 8, 0, 1, 1)).unwrap();
+    assert_eq!(s.len(), 1);
+    assert_eq!(admit(&mut s, &chunk("a", 7, 2, 1, 1)).unwrap_err().kind(), "old_incarnation");
+    // Other actors are unaffected.
+    admit(&mut s, &chunk("b", 1, 0, 1, 1)).unwrap();
+    assert_eq!(s.len(), 2);
+}
+
+#[test]
+fn advancing_the_version_drops_what_is_now_too_old() {
+    let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 1, ..cfg() });
+    s.set_version(3);
+    admit(&mut s, &chunk("a", 1, 0, 2, 1)).unwrap();
+    admit(&mut s, &chunk("b", 1, 0, 3, 1)).unwrap();
+    s.set_version(4);
+    assert_eq!(s.len(), 1);
+    assert_eq!(s.stats().dropped_stale, 1);
+    for i in 0..3 {
+        admit(&mut s, &chunk("c", 1, i, 4, 1)).unwrap();
+    }
+    assert!(s.is_full());
+}
