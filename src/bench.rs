@@ -14,6 +14,25 @@ pub enum Command {
     /// Env steps per second without a predictor: one env on one thread, then a VecEnv on N threads.
     /// A goal-seek driver (0.8 v_max) supplies the actions; episodes auto-reset over the train split.
     Env(EnvArgs),
+    /// MPC solve time per step over a split (median and p99 in ms), with the given predictions.
+    Mpc(MpcArgs),
+    /// PCG / UAW-PCG inference time per env step: faithful (one env, every pedestrian every
+    /// step), worst case (60 pedestrians) and amortised over a batched training rollout.
+    Predictor(crowdnav_predictor::cli::BenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct MpcArgs {
+    #[command(flatten)]
+    planner: crate::eval::PlannerArgs,
+    /// Which scenarios to drive.
+    #[arg(long, value_enum, default_value_t = crate::scenarios::SplitArg::Test)]
+    split: crate::scenarios::SplitArg,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
 }
 
 #[derive(clap::Args, Debug)]
@@ -60,7 +79,46 @@ struct EnvReport {
 pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
     match cmd {
         Command::Env(args) => bench_env(args, data),
+        Command::Mpc(args) => bench_mpc(args, data),
+        Command::Predictor(args) => crowdnav_predictor::cli::run_bench(args.with_data_dir(data)),
     }
+}
+
+fn bench_mpc(args: MpcArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    anyhow::ensure!(args.planner.planner.mpc().is_some(), "bench mpc needs an MPC planner (--planner mpc-ed-hard|mpc-ed-soft|mpc-md-hard|mpc-ed-cost)");
+    let crate::eval::Built { mut env, mut planner, mpc } = args.planner.build(data, args.split)?;
+    let handle = mpc.expect("MPC planners have a handle");
+    handle.clear();
+    let n = env.scenarios().len().min(args.episodes.unwrap_or(usize::MAX));
+    let bar = crate::output::progress(n as u64, "episodes");
+    let records: Vec<_> = (0..n)
+        .map(|i| {
+            let r = crowdnav_env::run_episode(&mut env, planner.as_mut(), i, |_| {});
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    let predictor = env.predictor().map_or("none".to_string(), |p| p.name().to_string());
+    let report = crowdnav_mpc::report(args.planner.planner.name(), &predictor, &handle.episodes(), &records);
+    match args.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
+        Format::Table => {
+            print_table(
+                &["planner", "predictor", "steps", "median ms", "p99 ms", "max ms", "infeasible"],
+                &[vec![
+                    report.planner.clone(),
+                    report.predictor.clone(),
+                    report.count.to_string(),
+                    format!("{:.3}", report.median_ms),
+                    format!("{:.3}", report.p99_ms),
+                    format!("{:.3}", report.max_ms),
+                    report.infeasible_steps.to_string(),
+                ]],
+            );
+        }
+    }
+    Ok(())
 }
 
 fn bench_env(args: EnvArgs, data: Option<&Path>) -> anyhow::Result<()> {

@@ -8,10 +8,18 @@ use crowdnav_env::{EnvConfig, ScenarioSet, data_dir};
 use serde::{Deserialize, Serialize};
 
 /// A crowdnav config file. Every section is optional; missing fields take the paper's defaults.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
+    /// What a training run is (name, seed, budget, network, actors, predictor).
+    pub run: crate::train::RunSettings,
     pub env: EnvConfig,
+    /// The MPC planners' weights and solver settings.
+    pub mpc: crowdnav_mpc::MpcConfig,
+    pub ppo: crowdnav_learner::PpoConfig,
+    pub actor: crowdnav_actor::ActorSettings,
+    pub learner: crowdnav_learner::LearnerSettings,
+    pub zenoh: crowdnav_transport::ZenohConfig,
 }
 
 impl Config {
@@ -22,6 +30,8 @@ impl Config {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
         let cfg: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         cfg.env.validate().with_context(|| format!("{}", path.display()))?;
+        cfg.ppo.validate().with_context(|| format!("{}", path.display()))?;
+        cfg.zenoh.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
 }

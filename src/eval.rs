@@ -3,10 +3,13 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::Context;
 use clap::ValueEnum;
-use crowdnav_env::{CrowdEnv, EnvConfig, EpisodeRecord, GoalSeek, HumanDriver, MetricOptions, Planner, PredictionMode, Summary};
+use crowdnav_env::{CrowdEnv, Scenario, EnvConfig, EpisodeRecord, GoalSeek, HumanDriver, MetricOptions, Planner, PredictionMode, Summary, TrajectoryPredictor};
+use crowdnav_mpc::{MpcHandle, MpcVariant};
+use crowdnav_predictor::{DropoutMode, PredictorOptions, Pretrained};
 
 use crate::config::{Config, load_scenarios};
 use crate::output::{Format, print_table, progress};
@@ -18,6 +21,41 @@ pub enum PlannerArg {
     HumanDriver,
     /// Head straight for the goal at --speed-fraction of v_max, ignoring pedestrians.
     GoalSeek,
+    /// MPC, minimum-distance hard constraint (ED-MPC-EDC).
+    MpcEdHard,
+    /// MPC, minimum-distance soft constraint with bounded slack (ED-MPC-AEDC).
+    MpcEdSoft,
+    /// MPC, collision-probability (Mahalanobis) hard constraint (ED-MPC-MDC).
+    MpcMdHard,
+    /// MPC with the distance term in the cost only (no constraint): an ablation.
+    MpcEdCost,
+    /// A trained DRL policy (--checkpoint), deterministic: the Gaussian mean.
+    Policy,
+}
+
+impl PlannerArg {
+    pub fn name(self) -> &'static str {
+        match self {
+            PlannerArg::HumanDriver => "human-driver",
+            PlannerArg::GoalSeek => "goal-seek",
+            PlannerArg::MpcEdHard => "mpc-ed-hard",
+            PlannerArg::MpcEdSoft => "mpc-ed-soft",
+            PlannerArg::MpcMdHard => "mpc-md-hard",
+            PlannerArg::MpcEdCost => "mpc-ed-cost",
+            PlannerArg::Policy => "policy",
+        }
+    }
+
+    /// The MPC variant, for the MPC planners.
+    pub fn mpc(self) -> Option<MpcVariant> {
+        match self {
+            PlannerArg::MpcEdHard => Some(MpcVariant::EdHard),
+            PlannerArg::MpcEdSoft => Some(MpcVariant::EdSoft),
+            PlannerArg::MpcMdHard => Some(MpcVariant::MdHard),
+            PlannerArg::MpcEdCost => Some(MpcVariant::EdCost),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -26,7 +64,12 @@ pub enum PredictionArg {
     None,
     /// Ground-truth future positions from the data (14 features, prediction reward).
     Truth,
+    /// A trained predictor, see --predictor (14 features, or 42 with UAW-PCG's covariances).
+    Inferred,
 }
+
+/// The models `--predictor` knows by name (anything else must be a weights file).
+pub const PREDICTOR_NAMES: &str = "uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg";
 
 /// How to build the env and the planner: shared by `eval` and `render`.
 #[derive(clap::Args, Debug, Clone)]
@@ -37,27 +80,59 @@ pub struct PlannerArgs {
     /// goal-seek: speed as a fraction of v_max (raw action a0, clipped to [-1, 1] by the env).
     #[arg(long, default_value_t = 0.8, value_name = "F")]
     pub speed_fraction: f32,
-    /// Source of the pedestrians' predicted future (overrides the config's env.prediction).
+    /// Source of the pedestrians' predicted future (overrides the config's env.prediction; MPC
+    /// planners default to `truth`).
     #[arg(long, value_enum)]
     pub prediction: Option<PredictionArg>,
-    /// TOML config file (its [env] section); missing fields take the paper's defaults.
+    /// The trained predictor of `--prediction inferred`: uaw-pcg (the authors' UAW-PCG, with
+    /// covariances), pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg, or a safetensors weights file
+    /// [default: uaw-pcg].
+    #[arg(long, value_name = "NAME|PATH")]
+    pub predictor: Option<String>,
+    /// The predictor's dropout at inference: `on` as the authors ran it, `off`, or `seeded`
+    /// (reproducible masks, cached predictions).
+    #[arg(long, value_enum, default_value_t = DropoutMode::On)]
+    pub dropout: DropoutMode,
+    /// TOML config file (its [env] section); missing fields take the paper's defaults. For
+    /// `--planner policy` the default is the configuration the checkpoint was trained with.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// `--planner policy`: a run directory, its checkpoints/, a `latest` file or a version dir.
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// An env with its planner; `mpc` gives the MPC planners' per-step statistics.
+pub struct Built {
+    pub env: CrowdEnv,
+    pub planner: Box<dyn Planner>,
+    pub mpc: Option<MpcHandle>,
 }
 
 impl PlannerArgs {
     /// The env config this planner runs under: the file's, with the CLI overrides.
     pub fn env_config(&self) -> anyhow::Result<EnvConfig> {
-        let mut env = Config::load(self.config.as_deref())?.env;
+        let mut env = self.base_config()?.env;
+        if self.planner.mpc().is_some() && self.prediction.is_none() && env.prediction == PredictionMode::None {
+            // An MPC needs forecasts; without a trained predictor the data's own future is used.
+            env.prediction = PredictionMode::Truth;
+        }
         if let Some(p) = self.prediction {
             env.prediction = match p {
                 PredictionArg::None => PredictionMode::None,
                 PredictionArg::Truth => PredictionMode::Truth,
+                PredictionArg::Inferred => PredictionMode::Inferred,
             };
         }
         env.human_driver = self.planner == PlannerArg::HumanDriver;
         if env.human_driver && env.prediction != PredictionMode::None {
             anyhow::bail!("--planner human-driver replays the log in the no-prediction env; drop --prediction");
+        }
+        if env.prediction == PredictionMode::Inferred {
+            // The observation layout and the reward follow the model: covariances or not.
+            env.uncertainty_aware = self.predictor_uncertainty_aware()?;
+        } else if let Some(p) = &self.predictor {
+            anyhow::bail!("--predictor {p} is the model of `--prediction inferred`, but the prediction is `{}`", env.prediction.name());
         }
         if !(-1.0..=1.0).contains(&self.speed_fraction) {
             anyhow::bail!("--speed-fraction {}: must lie in [-1, 1]", self.speed_fraction);
@@ -66,20 +141,98 @@ impl PlannerArgs {
         Ok(env)
     }
 
-    pub fn planner(&self) -> Box<dyn Planner> {
-        match self.planner {
-            PlannerArg::HumanDriver => Box::new(HumanDriver),
-            PlannerArg::GoalSeek => Box::new(GoalSeek { speed_fraction: self.speed_fraction }),
+    /// The training configuration stored in `--checkpoint` (for `--planner policy`).
+    fn trained_config(&self) -> anyhow::Result<Option<Config>> {
+        if self.planner != PlannerArg::Policy {
+            return Ok(None);
+        }
+        let path = self.checkpoint.as_ref().ok_or_else(|| {
+            anyhow::anyhow!("--planner policy needs --checkpoint PATH (a run dir, its checkpoints/, latest, or a version dir)")
+        })?;
+        let manifest = crowdnav_learner::checkpoint::load(path)?.manifest;
+        let cfg: Config = toml::from_str(&manifest.config_toml).with_context(|| format!("{}: its training config", path.display()))?;
+        Ok(Some(cfg))
+    }
+
+    /// `--config`, or else the checkpoint's training config, or else the defaults.
+    fn base_config(&self) -> anyhow::Result<Config> {
+        match (&self.config, self.trained_config()?) {
+            (None, Some(trained)) => Ok(trained),
+            _ => Config::load(self.config.as_deref()),
         }
     }
 
+    /// The `--predictor` model (name or weights path); a policy defaults to its training one.
+    pub fn predictor_name(&self) -> String {
+        self.predictor
+            .clone()
+            .or_else(|| self.trained_config().ok().flatten().and_then(|c| c.run.predictor))
+            .unwrap_or_else(|| "uaw-pcg".into())
+    }
+
+    /// Whether the `--predictor` model has meaningful covariances, without loading it.
+    fn predictor_uncertainty_aware(&self) -> anyhow::Result<bool> {
+        let name = self.predictor_name();
+        let name = name.as_str();
+        if let Some(p) = Pretrained::parse(name) {
+            return Ok(p.uncertainty_aware());
+        }
+        let path = Path::new(name);
+        if !path.is_file() {
+            anyhow::bail!("--predictor {name}: no such model; give one of {PREDICTOR_NAMES}, or a safetensors weights file");
+        }
+        crowdnav_predictor::weights::metadata_flag(path, "uncertainty_aware").ok_or_else(|| {
+            anyhow::anyhow!("--predictor {name}: the weights file does not say whether the model is uncertainty-aware (metadata `uncertainty_aware`)")
+        })
+    }
+
+    /// The trained predictor of `--prediction inferred` (None for the other modes).
+    fn trained_predictor(&self, cfg: &EnvConfig, data: Option<&Path>) -> anyhow::Result<Option<Arc<dyn TrajectoryPredictor>>> {
+        if cfg.prediction != PredictionMode::Inferred {
+            return Ok(None);
+        }
+        let name = self.predictor_name();
+        let opts = PredictorOptions { dropout: self.dropout, ..PredictorOptions::default() };
+        let p = crowdnav_predictor::load_trajectory_predictor(&name, data, &opts).with_context(|| format!("--predictor {name}"))?;
+        tracing::debug!("predictor {} (uncertainty-aware: {}, dropout {:?})", p.name(), p.uncertainty_aware(), self.dropout);
+        Ok(Some(p))
+    }
+
+    fn planner(&self) -> anyhow::Result<(Box<dyn Planner>, Option<MpcHandle>)> {
+        Ok(match self.planner {
+            PlannerArg::HumanDriver => (Box::new(HumanDriver), None),
+            PlannerArg::GoalSeek => (Box::new(GoalSeek { speed_fraction: self.speed_fraction }), None),
+            PlannerArg::Policy => {
+                let path = self.checkpoint.as_ref().expect("checked by env_config");
+                (Box::new(crate::policy_planner::PolicyPlanner::load(path)?.planner), None)
+            }
+            p => {
+                let variant = p.mpc().expect("the other planners are MPC");
+                let cfg = Config::load(self.config.as_deref())?.mpc;
+                cfg.validate().map_err(|e| anyhow::anyhow!("config section [mpc]: {e}"))?;
+                let (planner, handle) = crowdnav_mpc::planner(variant, cfg);
+                (planner, Some(handle))
+            }
+        })
+    }
+
     /// The env over `split`'s scenarios and the planner, ready to run.
-    pub fn build(&self, data: Option<&Path>, split: SplitArg) -> anyhow::Result<(CrowdEnv, Box<dyn Planner>)> {
+    pub fn build(&self, data: Option<&Path>, split: SplitArg) -> anyhow::Result<Built> {
         let cfg = self.env_config()?;
         let set = load_scenarios(data, &cfg)?;
-        let list = crowdnav_env::scenario_list(&set, split.split());
-        let env = CrowdEnv::new(cfg, list, None)?;
-        Ok((env, self.planner()))
+        self.build_list(data, crowdnav_env::scenario_list(&set, split.split()))
+    }
+
+    /// Like `build`, over a given scenario list (`data` locates the authors' predictor weights).
+    pub fn build_list(&self, data: Option<&Path>, list: Arc<Vec<Arc<Scenario>>>) -> anyhow::Result<Built> {
+        let mut cfg = self.env_config()?;
+        let predictor = self.trained_predictor(&cfg, data)?;
+        if let Some(p) = &predictor {
+            cfg.uncertainty_aware = p.uncertainty_aware();
+        }
+        let env = CrowdEnv::new(cfg, list, predictor)?;
+        let (planner, mpc) = self.planner()?;
+        Ok(Built { env, planner, mpc })
     }
 }
 
@@ -106,22 +259,56 @@ pub struct Args {
 }
 
 pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
-    let (mut env, mut planner) = args.planner.build(data, args.split)?;
+    let Built { mut env, mut planner, mpc } = args.planner.build(data, args.split)?;
     let bar = progress(env.scenarios().len() as u64, "episodes");
     let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| bar.inc(1));
     bar.finish_and_clear();
     let opts = MetricOptions { nav_time_full_steps: args.nav_time_full_steps, per_episode_intrusion: args.per_episode_intrusion };
-    let name = match args.planner.planner {
-        PlannerArg::HumanDriver => "human-driver",
-        PlannerArg::GoalSeek => "goal-seek",
-    };
+    let name = args.planner.planner.name();
     let summary = Summary::new(name, args.split.name(), &records, env.config().time_step, opts);
+    let mpc_report = mpc.map(|h| {
+        let predictor = env.predictor().map_or("none".to_string(), |p| p.name().to_string());
+        crowdnav_mpc::report(name, &predictor, &h.episodes(), &records)
+    });
     if let Some(path) = &args.episodes_csv {
         write_episodes_csv(path, &records, env.config().time_step, opts)?;
     }
     match args.format {
-        Format::Json => println!("{}", serde_json::to_string_pretty(&summary)?),
-        Format::Table => print_summary(&summary),
+        Format::Json => {
+            let mut v = serde_json::to_value(&summary)?;
+            if let Some(m) = &mpc_report {
+                v["prediction"] = serde_json::json!(env.config().prediction.name());
+                v["infeasible_steps"] = serde_json::json!(m.infeasible_steps);
+                v["solve_time_ms"] = serde_json::json!({"mean": m.mean_ms, "std": m.std_ms, "median": m.median_ms, "p99": m.p99_ms});
+            }
+            if env.config().prediction == PredictionMode::Inferred {
+                v["prediction"] = serde_json::json!("inferred");
+                v["predictor"] = serde_json::json!(env.predictor().map(|p| p.name().to_string()));
+                v["uncertainty_aware"] = serde_json::json!(env.config().uncertainty_aware);
+                v["dropout"] = serde_json::json!(args.planner.dropout);
+            }
+            println!("{}", serde_json::to_string_pretty(&v)?)
+        }
+        Format::Table => {
+            print_summary(&summary);
+            if let Some(p) = env.predictor().filter(|_| env.config().prediction == PredictionMode::Inferred) {
+                println!(
+                    "predictor {} (dropout {}, {}uncertainty-aware)",
+                    p.name(),
+                    args.planner.dropout.to_possible_value().map_or_else(String::new, |v| v.get_name().to_string()),
+                    if p.uncertainty_aware() { "" } else { "not " }
+                );
+            }
+            if let Some(m) = &mpc_report {
+                println!(
+                    "MPC ({} predictions): {} infeasible steps; solve time median {:.2} ms, p99 {:.2} ms",
+                    env.config().prediction.name(),
+                    m.infeasible_steps,
+                    m.median_ms,
+                    m.p99_ms
+                );
+            }
+        }
     }
     Ok(())
 }

@@ -6,8 +6,11 @@ mod config;
 mod data;
 mod eval;
 mod output;
+mod plot;
+mod policy_planner;
 mod render;
 mod scenarios;
+mod train;
 
 use std::path::PathBuf;
 
@@ -47,6 +50,18 @@ enum Command {
     /// Get or locate the HBS dataset.
     #[command(subcommand)]
     Data(data::Command),
+    /// Train and evaluate the PCG / UAW-PCG pedestrian predictor.
+    #[command(subcommand)]
+    Predictor(crowdnav_predictor::cli::PredictorCommand),
+    /// Train a policy: the learner in this process plus [run].actors actor processes over zenoh
+    /// on loopback (deploy/local.toml is the 2-core default). Ctrl-C stops with a checkpoint.
+    Train(train::TrainArgs),
+    /// Run only the learner (for multi-machine deployments).
+    Learner(train::LearnerArgs),
+    /// Run one actor process that connects to a learner or zenoh router.
+    Actor(train::ActorArgs),
+    /// Learning curves of a run directory as a PNG.
+    Plot(plot::Args),
 }
 
 fn main() {
@@ -68,6 +83,11 @@ fn main() {
         Command::Render(a) => render::run(a, data),
         Command::Bench(c) => bench::run(c, data),
         Command::Data(c) => data::run(c, data),
+        Command::Train(a) => train::train(a, data),
+        Command::Learner(a) => train::learner(a, data),
+        Command::Actor(a) => train::actor(a, data),
+        Command::Plot(a) => plot::run(a),
+        Command::Predictor(c) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -164,3 +164,49 @@ fn every_command_has_help() {
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage"), "{args:?}");
     }
 }
+
+#[test]
+fn eval_goal_seek_with_the_inferred_uaw_pcg_predictor() {
+    // Goal-seek ignores pedestrians: the trajectories (and so the Table III row) are those of the
+    // no-prediction env (spec §13: success 0.55); only the rewards see the predictor.
+    let s = ok_json(&[
+        "eval", "--planner", "goal-seek", "--prediction", "inferred", "--predictor", "uaw-pcg", "--dropout", "seeded", "--split", "test",
+        "--format", "json",
+    ]);
+    assert_eq!(s["episodes"], 58);
+    assert_eq!(format!("{:.2}", s["success_rate"].as_f64().unwrap()), "0.55");
+    assert_eq!(s["prediction"], "inferred");
+    assert_eq!(s["predictor"], "uaw-pcg");
+    assert_eq!(s["uncertainty_aware"], true);
+    assert_eq!(s["dropout"], "seeded");
+}
+
+#[test]
+fn predictor_eval_reproduces_the_dropout_off_table_ii_row() {
+    let m = ok_json(&["predictor", "eval", "--pretrained", "uaw-pcg", "--dropout", "off", "--format", "json"]);
+    assert_eq!(m["windows"], 1081);
+    let ade = m["ade"].as_f64().unwrap();
+    let fde = m["fde"].as_f64().unwrap();
+    assert!((ade - 1.1909).abs() < 1e-3, "ADE {ade}");
+    assert!((fde - 2.0738).abs() < 1e-3, "FDE {fde}");
+}
+
+#[test]
+fn bad_predictor_choices_are_refused_clearly() {
+    fails_with(
+        &["eval", "--planner", "goal-seek", "--prediction", "inferred", "--predictor", "nope"],
+        "uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg",
+    );
+    fails_with(&["eval", "--planner", "goal-seek", "--predictor", "uaw-pcg"], "--prediction inferred");
+    fails_with(&["eval", "--planner", "human-driver", "--prediction", "inferred"], "drop --prediction");
+    fails_with(&["eval", "--planner", "goal-seek", "--prediction", "inferred", "--dropout", "sometimes"], "invalid value 'sometimes'");
+}
+
+#[test]
+fn predictor_commands_have_help() {
+    for args in [vec!["predictor", "--help"], vec!["predictor", "train", "--help"], vec!["predictor", "eval", "--help"], vec!["bench", "predictor", "--help"]] {
+        let out = crowdnav(&args);
+        assert!(out.status.success(), "{args:?}");
+        assert!(String::from_utf8_lossy(&out.stdout).contains("Usage"), "{args:?}");
+    }
+}

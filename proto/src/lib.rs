@@ -88,7 +88,10 @@ pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<Weigh
 /// sha256; chunks of an older version than the one being assembled are dropped.
 #[derive(Debug, Default)]
 pub struct WeightsAssembler {
+    /// The version being assembled.
     version: Option<u64>,
+    /// The newest version completed: its late duplicates and anything older are dropped.
+    completed: Option<u64>,
     parts: Vec<Option<Vec<u8>>>,
     digest: Vec<u8>,
     total: u64,
@@ -109,10 +112,14 @@ impl WeightsAssembler {
                 c.index, c.count, c.total_bytes, self.max_bytes
             )));
         }
+        if self.completed.is_some_and(|done| c.version <= done) {
+            return Ok(None);
+        }
         match self.version {
             Some(v) if c.version < v => return Ok(None),
             Some(v) if c.version == v => {}
             _ => {
+                // A newer version replaces a half-assembled older one.
                 self.version = Some(c.version);
                 self.parts = vec![None; c.count as usize];
                 self.digest = c.sha256.to_vec();
@@ -131,8 +138,7 @@ impl WeightsAssembler {
         if blob.len() as u64 != self.total || sha256(&blob) != self.digest {
             return Err(WireError::Weights(format!("version {version}: reassembled blob fails its sha256")));
         }
-        // Remember the version so late duplicates of it are dropped as old.
-        self.version = Some(version + 1);
+        self.completed = Some(version);
         Ok(Some((version, blob)))
     }
 }
@@ -169,12 +175,21 @@ mod tests {
         assert_eq!(a.push(chunks[2].clone()).unwrap(), Some((3, blob.clone())));
         // A late duplicate of the finished version is old now.
         assert_eq!(a.push(chunks[2].clone()).unwrap(), None);
+        // The next versions assemble too, one after the other.
+        for v in [4, 5] {
+            let next: Vec<u8> = blob.iter().map(|b| b.wrapping_add(v as u8)).collect();
+            let mut got = None;
+            for c in split_weights(v, &next, 4096) {
+                got = a.push(c).unwrap();
+            }
+            assert_eq!(got, Some((v, next)));
+        }
         // Corruption is detected by the digest.
-        let mut c = split_weights(4, &blob, 1 << 20);
+        let mut c = split_weights(6, &blob, 1 << 20);
         c[0].data = vec![0u8; blob.len()].into();
         assert!(a.push(c.remove(0)).is_err());
         // Oversized claims are refused before allocating.
-        let mut big = split_weights(5, &blob, 4096).remove(0);
+        let mut big = split_weights(7, &blob, 4096).remove(0);
         big.total_bytes = 1 << 40;
         assert!(a.push(big).is_err());
     }

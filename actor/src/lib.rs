@@ -1,0 +1,240 @@
+//! `crowdnav-actor`: one actor process. It steps a vector of environments (with the configured
+//! predictor), acts with the newest policy it has, and publishes T-step rollout chunks over
+//! zenoh. New weights are reassembled in the background and applied between chunks only, so a
+//! chunk is always collected by a single policy version.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use burn::tensor::Device;
+use crowdnav_env::{EnvConfig, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
+use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
+use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
+use crowdnav_transport::{Keys, WeightsListener, ZenohConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// The `[actor]` section: how much each actor process runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorSettings {
+    /// Environments per actor process.
+    pub envs: usize,
+    /// Threads stepping them.
+    pub threads: usize,
+    /// How long to wait for the learner's first weights, s.
+    pub connect_timeout_s: f64,
+}
+
+impl Default for ActorSettings {
+    fn default() -> Self {
+        ActorSettings { envs: 8, threads: 1, connect_timeout_s: 120.0 }
+    }
+}
+
+/// Everything an actor needs.
+pub struct ActorRun {
+    pub actor_id: String,
+    pub run: String,
+    pub seed: u64,
+    pub env: EnvConfig,
+    pub scenarios: Arc<Vec<Arc<Scenario>>>,
+    pub predictor: Option<Arc<dyn TrajectoryPredictor>>,
+    pub policy: PolicyConfig,
+    pub steps: usize,
+    pub zenoh: ZenohConfig,
+    pub settings: ActorSettings,
+    /// Sync mode: wait for the next version after each chunk (exact on-policy PPO).
+    pub sync: bool,
+    pub stop: Arc<AtomicBool>,
+}
+
+/// A random incarnation id: chunks of an earlier process with the same actor id are stale.
+fn incarnation() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)
+}
+
+/// Runs the actor until `stop` is set or the learner says stop.
+pub fn run(a: ActorRun) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let keys = Keys::new(&a.run)?;
+    let (session, listener, publisher, stop_sub) = rt.block_on(async {
+        let session = crowdnav_transport::open(&a.zenoh).await?;
+        let listener = WeightsListener::new(&session, &keys).await?;
+        let publisher = crowdnav_transport::rollout_publisher(&session, &keys, &a.actor_id).await?;
+        let stop_sub = crowdnav_transport::control_subscriber(&session, &keys).await?;
+        anyhow::Ok((session, listener, publisher, stop_sub))
+    })?;
+    let learner_stop = stop_sub.flag();
+    let stopped = || a.stop.load(Ordering::Relaxed) || learner_stop.load(Ordering::Relaxed);
+    let deadline = Duration::from_secs_f64(a.settings.connect_timeout_s);
+    let first = rt.block_on(listener.fetch_latest(&session, &keys, deadline))?;
+    tracing::info!("{}: got policy version {first}", a.actor_id);
+    let device = Device::flex();
+    let mut latest = listener.latest();
+    let (mut version, mut model) = load_latest(&latest, &a.policy, &device)?;
+
+    let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
+    let b = venv.len();
+    let hidden = a.policy.hidden;
+    let mut h = vec![0.0f32; b * hidden];
+    let mut masks = vec![1.0f32; b];
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0xac70_7200);
+    let inc = incarnation();
+    let mut sequence = 0u64;
+    let mut env_steps = 0u64;
+    let t_start = Instant::now();
+    while !stopped() {
+        let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
+        env_steps += (a.steps * b) as u64;
+        let msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
+        sequence += 1;
+        rt.block_on(async { publisher.put(msg.encode_to_vec()).await }).map_err(|e| anyhow::anyhow!("publish rollout: {e}"))?;
+        tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());
+        // New weights are applied between chunks only; in sync mode the next chunk waits for them.
+        let newer = |w: &Option<(u64, Arc<Vec<u8>>)>| w.as_ref().is_some_and(|(v, _)| *v > version);
+        if a.sync {
+            loop {
+                if stopped() {
+                    return Ok(());
+                }
+                let got = rt.block_on(async { tokio::time::timeout(Duration::from_millis(200), latest.wait_for(newer)).await });
+                if matches!(got, Ok(Ok(_))) {
+                    break;
+                }
+            }
+        }
+        if newer(&latest.borrow()) {
+            (version, model) = load_latest(&latest, &a.policy, &device)?;
+        }
+        latest.mark_unchanged();
+    }
+    tracing::info!("{}: stopping after {sequence} chunks", a.actor_id);
+    Ok(())
+}
+
+fn load_latest(latest: &crowdnav_transport::LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(u64, PolicyNet)> {
+    let (v, blob) = latest.borrow().clone().ok_or_else(|| anyhow::anyhow!("no weights yet"))?;
+    let model = crowdnav_policy::from_bytes(cfg, &blob, device)?;
+    Ok((v, model))
+}
+
+/// T steps of B envs, as the learner needs them.
+struct Chunk {
+    steps: usize,
+    envs: usize,
+    width: usize,
+    obs: Vec<ObsBatch>,
+    actions: Vec<f32>,
+    log_probs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    masks: Vec<f32>,
+    timeouts: Vec<f32>,
+    next_values: Vec<f32>,
+    hidden0: Vec<f32>,
+    episodes: Vec<EpisodeStats>,
+}
+
+/// Collects one chunk (spec §6's rollout loop), carrying the GRU state and masks across chunks.
+fn collect(
+    venv: &mut VecEnv,
+    model: &PolicyNet,
+    device: &Device,
+    h: &mut Vec<f32>,
+    masks: &mut Vec<f32>,
+    rng: &mut ChaCha8Rng,
+    steps: usize,
+) -> Chunk {
+    let b = venv.len();
+    let log_std: Vec<f32> = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
+    let mut c = Chunk {
+        steps,
+        envs: b,
+        width: venv.env(0).observation().width,
+        obs: Vec::with_capacity(steps),
+        actions: Vec::with_capacity(steps * b * 2),
+        log_probs: Vec::with_capacity(steps * b),
+        values: Vec::with_capacity(steps * b),
+        rewards: Vec::with_capacity(steps * b),
+        masks: Vec::with_capacity((steps + 1) * b),
+        timeouts: Vec::with_capacity(steps * b),
+        next_values: Vec::new(),
+        hidden0: h.clone(),
+        episodes: Vec::new(),
+    };
+    for _ in 0..steps {
+        let obs = ObsBatch::from_observations(&venv.envs().map(|e| e.observation()).collect::<Vec<_>>());
+        let out = model.act(&obs, h, masks, device);
+        let actions = sample(&out.mean, &log_std, rng);
+        c.log_probs.extend(log_prob_slice(&actions, &out.mean, &log_std));
+        c.values.extend_from_slice(&out.value);
+        c.masks.extend_from_slice(masks);
+        let pairs: Vec<[f32; 2]> = actions.chunks_exact(2).map(|a| [a[0], a[1]]).collect();
+        c.actions.extend_from_slice(&actions);
+        c.obs.push(obs);
+        *h = out.hidden;
+        for (i, r) in venv.step(&pairs).iter().enumerate() {
+            c.rewards.push(r.transition.reward as f32);
+            c.timeouts.push(if r.transition.info == StepInfo::Timeout { 1.0 } else { 0.0 });
+            masks[i] = if r.transition.done { 0.0 } else { 1.0 };
+            if let Some(e) = &r.episode {
+                c.episodes.push(EpisodeStats {
+                    scenario: e.scenario as u32,
+                    outcome: e.outcome.name().into(),
+                    steps: e.steps as u32,
+                    episode_return: e.episode_reward as f32,
+                    path_length_m: e.path_length_m as f32,
+                    intrusion_steps: e.intrusions.len() as u32,
+                });
+            }
+        }
+    }
+    c.masks.extend_from_slice(masks);
+    let last = ObsBatch::from_observations(&venv.envs().map(|e| e.observation()).collect::<Vec<_>>());
+    c.next_values = model.act(&last, h, masks, device).value;
+    c
+}
+
+impl Chunk {
+    fn into_message(self, actor: &str, incarnation: u64, sequence: u64, version: u64, hidden: usize) -> RolloutChunk {
+        let (t, b, d) = (self.steps, self.envs, self.width);
+        let slots = self.obs.iter().map(|o| o.slots).max().unwrap_or(1);
+        let mut robot = Vec::with_capacity(t * b * 9);
+        let mut spatial = Vec::with_capacity(t * b * slots * d);
+        let mut visible = Vec::with_capacity(t * b);
+        for o in &self.obs {
+            robot.extend_from_slice(&o.robot);
+            for e in 0..b {
+                let rows = &o.spatial[e * o.slots * d..(e + 1) * o.slots * d];
+                spatial.extend_from_slice(rows);
+                spatial.resize(spatial.len() + (slots - o.slots) * d, PAD);
+                visible.push(o.detected[e] as f32);
+            }
+        }
+        RolloutChunk {
+            actor_id: actor.into(),
+            incarnation,
+            sequence,
+            policy_version: version,
+            steps: t as u32,
+            envs: b as u32,
+            robot: Some(Tensor::from_f32(&[t, b, 9], &robot)),
+            spatial: Some(Tensor::from_f32(&[t, b, slots, d], &spatial)),
+            visible: Some(Tensor::from_f32(&[t, b], &visible)),
+            actions: Some(Tensor::from_f32(&[t, b, 2], &self.actions)),
+            log_probs: Some(Tensor::from_f32(&[t, b], &self.log_probs)),
+            values: Some(Tensor::from_f32(&[t, b], &self.values)),
+            rewards: Some(Tensor::from_f32(&[t, b], &self.rewards)),
+            masks: Some(Tensor::from_f32(&[t + 1, b], &self.masks)),
+            timeouts: Some(Tensor::from_f32(&[t, b], &self.timeouts)),
+            next_values: Some(Tensor::from_f32(&[b], &self.next_values)),
+            hidden: Some(Tensor::from_f32(&[b, hidden], &self.hidden0)),
+            episodes: self.episodes,
+            hmac: Default::default(),
+        }
+    }
+}

@@ -1,0 +1,190 @@
+//! Checkpoints: `RUN_DIR/checkpoints/<version>/` holding the model, the optimizer state and a
+//! `manifest.json` (sha256 of every file, config, counters), plus `checkpoints/latest` naming the
+//! newest complete one. A checkpoint is written into a temporary directory and renamed into place,
+//! and `latest` is replaced by rename too, so a crash at any point leaves either the previous
+//! checkpoint or the new one — never a partial one that `latest` points at.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+pub const MODEL_FILE: &str = "model.bpk";
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const FORMAT: u32 = 1;
+
+/// Counters a resumed run continues from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Policy version = PPO updates done.
+    pub version: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: u32,
+    pub counters: Counters,
+    /// `paper` or `fast`, and the observation width D: what the model file needs to load.
+    pub network: String,
+    pub spatial_width: usize,
+    /// The full run configuration (TOML) the checkpoint was trained with.
+    pub config_toml: String,
+    /// sha256 (hex) of each file of the checkpoint.
+    pub files: Vec<(String, String)>,
+    pub created_unix_s: u64,
+}
+
+/// A verified checkpoint in memory.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    pub model: Vec<u8>,
+    pub optimizer: Vec<u8>,
+}
+
+fn hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let mut f = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    Ok(())
+}
+
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
+/// Writes a checkpoint under `run_dir/checkpoints/` and points `latest` at it; returns its dir.
+pub fn write(run_dir: &Path, manifest_base: Manifest, model: &[u8], optimizer: &[u8]) -> anyhow::Result<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
+    let name = format!("{:08}", manifest_base.counters.version);
+    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir(&tmp)?;
+    write_synced(&tmp.join(MODEL_FILE), model)?;
+    write_synced(&tmp.join(OPTIMIZER_FILE), optimizer)?;
+    let manifest = Manifest {
+        files: vec![(MODEL_FILE.into(), hex(model)), (OPTIMIZER_FILE.into(), hex(optimizer))],
+        format: FORMAT,
+        ..manifest_base
+    };
+    write_synced(&tmp.join(MANIFEST_FILE), serde_json::to_string_pretty(&manifest)?.as_bytes())?;
+    sync_dir(&tmp);
+    let dest = root.join(&name);
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest)?;
+    }
+    std::fs::rename(&tmp, &dest)?;
+    sync_dir(&root);
+    let latest_tmp = root.join(format!(".latest-{}", std::process::id()));
+    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
+    std::fs::rename(&latest_tmp, root.join("latest"))?;
+    sync_dir(&root);
+    Ok(dest)
+}
+
+/// Resolves `path` — a run directory, its `checkpoints/` directory, a `latest` file, or one
+/// checkpoint directory — to a checkpoint directory.
+pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
+    if path.join(MANIFEST_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let latest = if path.is_file() {
+        path.to_path_buf()
+    } else if path.join("latest").is_file() {
+        path.join("latest")
+    } else if path.join("checkpoints/latest").is_file() {
+        path.join("checkpoints/latest")
+    } else {
+        bail!("{}: no checkpoint there (neither a manifest.json nor a `latest` file)", path.display());
+    };
+    let name = std::fs::read_to_string(&latest).with_context(|| format!("cannot read {}", latest.display()))?;
+    let name = name.trim();
+    anyhow::ensure!(!name.is_empty() && !name.contains(['/', '\\']) && name != "..", "{}: bad content `{name}`", latest.display());
+    Ok(latest.parent().expect("a file has a parent").join(name))
+}
+
+/// Loads and verifies a checkpoint (every file against its manifest hash).
+pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
+    let dir = resolve(path)?;
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).with_context(|| format!("cannot read {}/{MANIFEST_FILE}", dir.display()))?;
+    let manifest: Manifest = serde_json::from_str(&text).with_context(|| format!("{}/{MANIFEST_FILE} is not a crowdnav manifest", dir.display()))?;
+    anyhow::ensure!(manifest.format == FORMAT, "{}: checkpoint format {} (this build reads {FORMAT})", dir.display(), manifest.format);
+    let read = |name: &str| -> anyhow::Result<Vec<u8>> {
+        let bytes = std::fs::read(dir.join(name)).with_context(|| format!("cannot read {}/{name}", dir.display()))?;
+        let want = manifest.files.iter().find(|(n, _)| n == name).map(|(_, h)| h.as_str());
+        anyhow::ensure!(want == Some(hex(&bytes).as_str()), "{}/{name}: sha256 does not match the manifest", dir.display());
+        Ok(bytes)
+    };
+    let model = read(MODEL_FILE)?;
+    let optimizer = read(OPTIMIZER_FILE)?;
+    Ok(Checkpoint { dir, manifest, model, optimizer })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest(version: u64) -> Manifest {
+        Manifest {
+            format: FORMAT,
+            counters: Counters { version, env_steps: version * 480, episodes: 3 },
+            network: "fast".into(),
+            spatial_width: 2,
+            config_toml: "[run]\n".into(),
+            files: vec![],
+            created_unix_s: 0,
+        }
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("crowdnav-ckpt-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn write_load_and_resolve() {
+        let run = temp("rt");
+        write(&run, manifest(3), b"model-3", b"optim-3").unwrap();
+        let dir = write(&run, manifest(7), b"model-7", b"optim-7").unwrap();
+        for p in [run.clone(), run.join("checkpoints"), run.join("checkpoints/latest"), dir.clone()] {
+            let c = load(&p).unwrap();
+            assert_eq!(c.manifest.counters.version, 7, "{}", p.display());
+            assert_eq!(c.model, b"model-7");
+        }
+        assert_eq!(load(&run.join("checkpoints/00000003")).unwrap().optimizer, b"optim-3");
+        std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn corruption_and_partial_writes_are_detected() {
+        let run = temp("bad");
+        let dir = write(&run, manifest(1), b"model", b"optim").unwrap();
+        std::fs::write(dir.join(MODEL_FILE), b"tampered").unwrap();
+        assert!(load(&dir).unwrap_err().to_string().contains("sha256"));
+        // A leftover temporary directory from a crash is not a checkpoint, and `latest` still
+        // names the last complete one.
+        write(&run, manifest(2), b"m2", b"o2").unwrap();
+        std::fs::create_dir_all(run.join("checkpoints/.tmp-00000003-1")).unwrap();
+        std::fs::write(run.join("checkpoints/.tmp-00000003-1/model.bpk"), b"half").unwrap();
+        assert_eq!(load(&run).unwrap().manifest.counters.version, 2);
+        assert!(load(&run.join("nothing")).is_err());
+        std::fs::remove_dir_all(run).ok();
+    }
+}

@@ -1,0 +1,11 @@
+//! `crowdnav-learner`: the central learner. It admits rollout chunks from the actors into the
+//! replay store, runs the PPO update (`ppo.rs`, one file, top to bottom) on burn's autodiff CPU
+//! device, broadcasts each new policy version, writes checkpoints and metrics.
+
+pub mod checkpoint;
+pub mod ppo;
+pub mod run;
+
+pub use checkpoint::{Checkpoint, Counters, Manifest};
+pub use ppo::{Ppo, PpoConfig, UpdateStats};
+pub use run::{LearnerRun, LearnerSettings, RunSummary};

@@ -1,0 +1,190 @@
+//! The predictor's parameters in PyTorch layout (spec `predictor_checkpoint.md` §3), read from and
+//! written to safetensors files with the authors' tensor names. Our own trained weights use the
+//! same names and layout, so every loader accepts both.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+
+pub const INPUT: usize = 2;
+pub const EMB: usize = 64;
+pub const HID: usize = 128;
+pub const OUT: usize = 5;
+pub const X: usize = 3 * EMB;
+pub const GATES: usize = 4 * HID;
+/// Total parameter count of the model (spec §3).
+pub const N_PARAMS: usize = 166_853;
+
+/// All twelve tensors, PyTorch `[out, in]` layout, f32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    pub weight_ih: Vec<f32>,
+    pub weight_hh: Vec<f32>,
+    pub bias_ih: Vec<f32>,
+    pub bias_hh: Vec<f32>,
+    pub in_w: Vec<f32>,
+    pub in_b: Vec<f32>,
+    pub ped_w: Vec<f32>,
+    pub ped_b: Vec<f32>,
+    pub veh_w: Vec<f32>,
+    pub veh_b: Vec<f32>,
+    pub out_w: Vec<f32>,
+    pub out_b: Vec<f32>,
+}
+
+/// `(name, shape)` of every tensor, in the checkpoint's order.
+pub const TENSORS: [(&str, &[usize]); 12] = [
+    ("cell.weight_ih", &[GATES, X]),
+    ("cell.weight_hh", &[GATES, HID]),
+    ("cell.bias_ih", &[GATES]),
+    ("cell.bias_hh", &[GATES]),
+    ("input_embedding_layer.weight", &[EMB, INPUT]),
+    ("input_embedding_layer.bias", &[EMB]),
+    ("tensor_embedding_layer.weight", &[EMB, 8]),
+    ("tensor_embedding_layer.bias", &[EMB]),
+    ("output_layer.weight", &[OUT, HID]),
+    ("output_layer.bias", &[OUT]),
+    ("tensor_embedding_layer_veh.weight", &[EMB, 8]),
+    ("tensor_embedding_layer_veh.bias", &[EMB]),
+];
+
+impl Params {
+    pub fn tensors(&self) -> [&Vec<f32>; 12] {
+        [
+            &self.weight_ih,
+            &self.weight_hh,
+            &self.bias_ih,
+            &self.bias_hh,
+            &self.in_w,
+            &self.in_b,
+            &self.ped_w,
+            &self.ped_b,
+            &self.out_w,
+            &self.out_b,
+            &self.veh_w,
+            &self.veh_b,
+        ]
+    }
+
+    fn from_vec(mut v: Vec<Vec<f32>>) -> Params {
+        let mut take = || v.remove(0);
+        Params {
+            weight_ih: take(),
+            weight_hh: take(),
+            bias_ih: take(),
+            bias_hh: take(),
+            in_w: take(),
+            in_b: take(),
+            ped_w: take(),
+            ped_b: take(),
+            out_w: take(),
+            out_b: take(),
+            veh_w: take(),
+            veh_b: take(),
+        }
+    }
+
+    /// Reads a safetensors file with the PyTorch names (the `<name>.safetensors` files of
+    /// `predictor_weights/`, or ours).
+    pub fn load(path: &Path) -> anyhow::Result<Params> {
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read predictor weights {}", path.display()))?;
+        Params::from_bytes(&bytes).with_context(|| format!("{}: not a PCG weight file", path.display()))
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> anyhow::Result<Params> {
+        let st = SafeTensors::deserialize(bytes)?;
+        let mut out = Vec::with_capacity(12);
+        for (name, shape) in TENSORS {
+            let t = st.tensor(name).with_context(|| format!("missing tensor `{name}`"))?;
+            if t.dtype() != Dtype::F32 {
+                bail!("tensor `{name}` is {:?}, expected F32", t.dtype());
+            }
+            if t.shape() != shape {
+                bail!("tensor `{name}` has shape {:?}, expected {:?}", t.shape(), shape);
+            }
+            let data: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            out.push(data);
+        }
+        Ok(Params::from_vec(out))
+    }
+
+    /// Writes the PyTorch-named safetensors file.
+    pub fn save(&self, path: &Path, metadata: Option<HashMap<String, String>>) -> anyhow::Result<()> {
+        let bytes: Vec<Vec<u8>> = self.tensors().iter().map(|t| t.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
+        let views: Vec<(String, TensorView<'_>)> = TENSORS
+            .iter()
+            .zip(&bytes)
+            .map(|((name, shape), b)| Ok((name.to_string(), TensorView::new(Dtype::F32, shape.to_vec(), b)?)))
+            .collect::<anyhow::Result<_>>()?;
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).ok();
+        }
+        safetensors::serialize_to_file(views, metadata, path)?;
+        Ok(())
+    }
+
+    pub fn n_params(&self) -> usize {
+        self.tensors().iter().map(|t| t.len()).sum()
+    }
+}
+
+/// The published and our own weight sets, by the names the CLI accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pretrained {
+    /// The authors' UAW-PCG, epoch 175 (Table II; the RL env's uncertainty-aware predictor).
+    UawPcg,
+    /// The authors' ITSC-2023 PCG, epoch 181 (the RL env's uncertainty-unaware predictor).
+    PcgItsc2023,
+    /// Our UAW-PCG, trained with this crate (`predictor/weights/`).
+    CrowdnavUawPcg,
+    /// Our PCG, trained with this crate.
+    CrowdnavPcg,
+}
+
+impl Pretrained {
+    pub fn name(self) -> &'static str {
+        match self {
+            Pretrained::UawPcg => "uaw-pcg",
+            Pretrained::PcgItsc2023 => "pcg-itsc2023",
+            Pretrained::CrowdnavUawPcg => "crowdnav-uaw-pcg",
+            Pretrained::CrowdnavPcg => "crowdnav-pcg",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Pretrained> {
+        [Pretrained::UawPcg, Pretrained::PcgItsc2023, Pretrained::CrowdnavUawPcg, Pretrained::CrowdnavPcg].into_iter().find(|p| p.name() == name)
+    }
+
+    /// Whether the model was trained with the Mahalanobis term (its covariances are meaningful).
+    pub fn uncertainty_aware(self) -> bool {
+        matches!(self, Pretrained::UawPcg | Pretrained::CrowdnavUawPcg)
+    }
+
+    /// Where the weights are: the authors' under `<data dir>/predictor_weights/`, ours next to
+    /// this crate (compiled-in path, overridable with `CROWDNAV_PREDICTOR_WEIGHTS`).
+    pub fn path(self, data_dir: &Path) -> PathBuf {
+        match self {
+            Pretrained::UawPcg => data_dir.join("predictor_weights/UAW-PCG/uawpcg_e175.safetensors"),
+            Pretrained::PcgItsc2023 => data_dir.join("predictor_weights/PCG-ITSC2023/pcg_itsc2023_e181.safetensors"),
+            Pretrained::CrowdnavUawPcg => own_weights_dir().join("crowdnav_uaw_pcg.safetensors"),
+            Pretrained::CrowdnavPcg => own_weights_dir().join("crowdnav_pcg.safetensors"),
+        }
+    }
+}
+
+/// Directory of our committed weights.
+pub fn own_weights_dir() -> PathBuf {
+    std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("weights"))
+}
+
+/// A `"true"`/`"false"` entry of a weight file's safetensors metadata.
+pub fn metadata_flag(path: &Path, key: &str) -> Option<bool> {
+    let bytes = std::fs::read(path).ok()?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes).ok()?;
+    meta.metadata().as_ref()?.get(key).map(|v| v == "true")
+}

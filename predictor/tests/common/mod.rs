@@ -1,0 +1,53 @@
+//! Locating the shared dataset, weights and golden files.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+
+use crowdnav_env::data_dir;
+use crowdnav_predictor::data::WindowSet;
+use crowdnav_predictor::{Params, Pretrained};
+
+fn shared() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
+}
+
+/// The data directory: `CROWDNAV_DATA_DIR` (as CI sets it), else `../shared/data`.
+pub fn data_dir() -> PathBuf {
+    data_dir::locate(None)
+        .ok()
+        .or_else(|| Some(shared().join("data")).filter(|d| d.join(data_dir::HBS_FILE).is_file()))
+        .expect("hbs.csv not found: set CROWDNAV_DATA_DIR (CI sets it to ../shared/data)")
+}
+
+pub fn golden_dir() -> PathBuf {
+    let d = std::env::var_os("CROWDNAV_GOLDEN_DIR").map(PathBuf::from).unwrap_or_else(|| data_dir().join("../golden"));
+    assert!(d.join("README.md").is_file(), "golden files not found at {}", d.display());
+    d
+}
+
+pub fn params(p: Pretrained) -> Params {
+    Params::load(&p.path(&data_dir())).expect("published weights load")
+}
+
+pub fn windows() -> Arc<WindowSet> {
+    static SET: OnceLock<Arc<WindowSet>> = OnceLock::new();
+    SET.get_or_init(|| Arc::new(WindowSet::load(&data_dir().join(data_dir::HBS_FILE)).expect("hbs.csv loads"))).clone()
+}
+
+pub fn golden() -> serde_json::Value {
+    let path = golden_dir().join("predictor/uawpcg_testpath_dropout_off.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).expect("golden predictor file")).expect("golden json")
+}
+
+pub fn f(v: &serde_json::Value) -> f32 {
+    v.as_f64().expect("number") as f32
+}
+
+pub fn vec2(v: &serde_json::Value) -> [f32; 2] {
+    [f(&v[0]), f(&v[1])]
+}
+
+pub fn vec8(v: &serde_json::Value) -> [f32; 8] {
+    std::array::from_fn(|k| f(&v[k]))
+}

@@ -1,0 +1,63 @@
+//! A trained policy as a planner: `crowdnav eval --planner policy --checkpoint PATH`.
+//!
+//! As in the authors' test procedure (spec policy_ppo.md §9): deterministic action = the
+//! Gaussian mean, GRU state reset at the first step of every episode.
+
+use std::path::Path;
+
+use burn::tensor::Device;
+use crowdnav_env::{Action, CrowdEnv, Planner};
+use crowdnav_policy::{ObsBatch, PolicyNet};
+
+use crate::train::Network;
+
+pub struct PolicyPlanner {
+    model: PolicyNet,
+    device: Device,
+    hidden: Vec<f32>,
+    mask: f32,
+    label: String,
+}
+
+/// A loaded checkpoint's planner.
+pub struct Loaded {
+    pub planner: PolicyPlanner,
+}
+
+impl PolicyPlanner {
+    /// Loads and verifies a checkpoint (a run dir, its `checkpoints/`, `latest`, or one version).
+    pub fn load(path: &Path) -> anyhow::Result<Loaded> {
+        let c = crowdnav_learner::checkpoint::load(path)?;
+        let network = Network::parse(&c.manifest.network)?;
+        let policy = network.config(c.manifest.spatial_width);
+        let device = Device::flex();
+        let model = crowdnav_policy::from_bytes(&policy, &c.model, &device)?;
+        let planner = PolicyPlanner {
+            model,
+            device,
+            hidden: vec![0.0; policy.hidden],
+            mask: 0.0,
+            label: format!("policy(v{})", c.manifest.counters.version),
+        };
+        Ok(Loaded { planner })
+    }
+}
+
+impl Planner for PolicyPlanner {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn reset(&mut self, _env: &CrowdEnv) {
+        self.hidden.fill(0.0);
+        self.mask = 0.0;
+    }
+
+    fn act(&mut self, env: &CrowdEnv) -> Action {
+        let obs = ObsBatch::from_observations(&[env.observation()]);
+        let out = self.model.act(&obs, &self.hidden, &[self.mask], &self.device);
+        self.hidden = out.hidden;
+        self.mask = 1.0;
+        [out.mean[0], out.mean[1]]
+    }
+}

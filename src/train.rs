@@ -1,0 +1,324 @@
+//! `crowdnav train`, `crowdnav learner`, `crowdnav actor`: the actor-learner system as processes.
+//!
+//! `train` runs the learner in this process and starts `[run].actors` actor processes of this
+//! same binary (`crowdnav actor …`), all talking over zenoh on loopback; `learner` and `actor`
+//! run one side each, for multi-machine deployments (`deploy/cluster/`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use crowdnav_env::{EnvConfig, PredictionMode, Split, TrajectoryPredictor};
+use crowdnav_policy::PolicyConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Config, load_scenarios};
+
+/// Which widths the policy network has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Network {
+    /// The authors' widths (about 2.5 M parameters).
+    Paper,
+    /// Narrower, for CPUs.
+    Fast,
+}
+
+impl Network {
+    pub fn name(self) -> &'static str {
+        match self {
+            Network::Paper => "paper",
+            Network::Fast => "fast",
+        }
+    }
+
+    pub fn config(self, spatial_width: usize) -> PolicyConfig {
+        match self {
+            Network::Paper => PolicyConfig::paper(spatial_width),
+            Network::Fast => PolicyConfig::fast(spatial_width),
+        }
+    }
+
+    pub fn parse(name: &str) -> anyhow::Result<Network> {
+        match name {
+            "paper" => Ok(Network::Paper),
+            "fast" => Ok(Network::Fast),
+            other => anyhow::bail!("network `{other}`: allowed values are paper, fast"),
+        }
+    }
+}
+
+/// The `[run]` section: what one training run is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSettings {
+    /// Run name: the zenoh key prefix `crowdnav/<name>/` and the default run directory.
+    pub name: String,
+    pub seed: u64,
+    /// Env steps to train for (the paper: 4e7).
+    pub total_env_steps: u64,
+    pub network: Network,
+    /// Actor processes `crowdnav train` starts.
+    pub actors: usize,
+    /// Predictor for `env.prediction = "inferred"`: uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg,
+    /// crowdnav-pcg, or a weights path.
+    pub predictor: Option<String>,
+    /// Dropout of the predictor at inference: on (the authors'), seeded, off.
+    pub predictor_dropout: crowdnav_predictor::DropoutMode,
+}
+
+impl Default for RunSettings {
+    fn default() -> Self {
+        RunSettings {
+            name: "local".into(),
+            seed: 425,
+            total_env_steps: 40_000_000,
+            network: Network::Fast,
+            actors: 2,
+            predictor: None,
+            predictor_dropout: crowdnav_predictor::DropoutMode::On,
+        }
+    }
+}
+
+/// SIGINT / SIGTERM set this; the learner finishes its update, checkpoints and stops the actors.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+fn install_stop_handler() -> Arc<AtomicBool> {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    std::thread::spawn(move || {
+        while !STOP.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        tracing::warn!("stop requested: finishing the current update, then a final checkpoint");
+        f.store(true, Ordering::SeqCst);
+    });
+    flag
+}
+
+/// The predictor the env config asks for (None without inferred prediction).
+pub fn predictor_for(env: &mut EnvConfig, run: &RunSettings, data: Option<&Path>) -> anyhow::Result<Option<Arc<dyn TrajectoryPredictor>>> {
+    if env.prediction != PredictionMode::Inferred {
+        return Ok(None);
+    }
+    let name = run.predictor.as_deref().unwrap_or("uaw-pcg");
+    let opts = crowdnav_predictor::PredictorOptions { dropout: run.predictor_dropout, seed: run.seed, ..Default::default() };
+    let p = crowdnav_predictor::load_trajectory_predictor(name, data, &opts)?;
+    env.uncertainty_aware = p.uncertainty_aware();
+    Ok(Some(p))
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// TOML run configuration ([run], [env], [ppo], [actor], [learner], [zenoh]).
+    #[arg(long, value_name = "FILE", default_value = "deploy/local.toml")]
+    config: PathBuf,
+    /// Total env steps (overrides [run].total_env_steps).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Where checkpoints, metrics and logs go (default: runs/<run name>).
+    #[arg(long, value_name = "DIR")]
+    run_dir: Option<PathBuf>,
+    /// Continue from the run directory's latest checkpoint (counters and optimizer state).
+    #[arg(long)]
+    resume: bool,
+    /// Actor processes (overrides [run].actors).
+    #[arg(long)]
+    actors: Option<usize>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct LearnerArgs {
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    #[arg(long, value_name = "DIR")]
+    run_dir: Option<PathBuf>,
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long)]
+    resume: bool,
+    /// Env sequences per update (default: [run].actors × [actor].envs).
+    #[arg(long)]
+    batch_envs: Option<usize>,
+    /// Endpoint to listen on (overrides [zenoh].listen), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    listen: Option<String>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ActorArgs {
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// The learner's (or a zenoh router's) endpoint, e.g. tcp/127.0.0.1:7447.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Unique name of this actor in the run.
+    #[arg(long, default_value = "actor-0")]
+    actor_id: String,
+    /// Actor index: seeds its envs and action noise ([run].seed + 1000·(index + 1)).
+    #[arg(long, default_value_t = 0)]
+    index: u64,
+}
+
+fn load(path: &Path) -> anyhow::Result<(Config, String)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+    let cfg = Config::load(Some(path))?;
+    Ok((cfg, text))
+}
+
+/// Picks a free loopback port for a `tcp/127.0.0.1:0` listen endpoint.
+fn resolve_listen(endpoints: &mut [String]) -> anyhow::Result<()> {
+    for e in endpoints.iter_mut() {
+        if let Some(host) = e.strip_prefix("tcp/").and_then(|r| r.strip_suffix(":0")) {
+            let port = std::net::TcpListener::bind((host, 0)).with_context(|| format!("cannot bind {host}:0"))?.local_addr()?.port();
+            *e = format!("tcp/{host}:{port}");
+        }
+    }
+    Ok(())
+}
+
+fn learner_run(cfg: &Config, toml_text: String, run_dir: PathBuf, steps: Option<u64>, resume: bool, batch_envs: usize, progress: bool, stop: Arc<AtomicBool>) -> anyhow::Result<crowdnav_learner::RunSummary> {
+    let policy = cfg.run.network.config(cfg.env.features_per_pedestrian());
+    crowdnav_learner::run::run(crowdnav_learner::LearnerRun {
+        run: cfg.run.name.clone(),
+        run_dir,
+        seed: cfg.run.seed,
+        total_env_steps: steps.unwrap_or(cfg.run.total_env_steps),
+        batch_envs,
+        ppo: cfg.ppo.clone(),
+        policy,
+        network: cfg.run.network.name().into(),
+        zenoh: cfg.zenoh.clone(),
+        settings: cfg.learner.clone(),
+        config_toml: toml_text,
+        resume,
+        stop,
+        progress,
+    })
+}
+
+pub fn learner(args: LearnerArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let (mut cfg, text) = load(&args.config)?;
+    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    if let Some(l) = args.listen {
+        cfg.zenoh.listen = vec![l];
+    }
+    let run_dir = args.run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&cfg.run.name));
+    let batch = args.batch_envs.unwrap_or(cfg.run.actors * cfg.actor.envs);
+    let summary = learner_run(&cfg, text, run_dir, args.steps, args.resume, batch, true, install_stop_handler())?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let (mut cfg, _) = load(&args.config)?;
+    if !args.connect.is_empty() {
+        cfg.zenoh.connect = args.connect.clone();
+        cfg.zenoh.listen.clear();
+    }
+    let predictor = predictor_for(&mut cfg.env, &cfg.run, data)?;
+    let set = load_scenarios(data, &cfg.env)?;
+    let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
+    let policy = cfg.run.network.config(cfg.env.features_per_pedestrian());
+    crowdnav_actor::run(crowdnav_actor::ActorRun {
+        actor_id: args.actor_id,
+        run: cfg.run.name.clone(),
+        seed: cfg.run.seed.wrapping_add(1000 * (args.index + 1)),
+        env: cfg.env.clone(),
+        scenarios,
+        predictor,
+        policy,
+        steps: cfg.ppo.steps,
+        zenoh: cfg.zenoh.clone(),
+        settings: cfg.actor.clone(),
+        sync: cfg.learner.max_policy_lag == 0,
+        stop: install_stop_handler(),
+    })
+}
+
+/// Kills a child that does not exit by itself within `grace`.
+fn reap(mut child: Child, name: &str, grace: Duration) {
+    let t0 = Instant::now();
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) => {
+                if !status.success() {
+                    tracing::warn!("{name} exited with {status}");
+                }
+                return;
+            }
+            Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(50)),
+            _ => {
+                tracing::warn!("{name} did not stop in {grace:?}; killing it");
+                let _ = child.kill();
+                let _ = child.wait();
+                return;
+            }
+        }
+    }
+}
+
+pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let (mut cfg, _) = load(&args.config)?;
+    if let Some(n) = args.actors {
+        cfg.run.actors = n;
+    }
+    anyhow::ensure!(cfg.run.actors >= 1, "[run].actors must be at least 1");
+    if cfg.zenoh.listen.is_empty() {
+        cfg.zenoh.listen = vec!["tcp/127.0.0.1:0".into()];
+    }
+    resolve_listen(&mut cfg.zenoh.listen)?;
+    let run_dir = args.run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&cfg.run.name));
+    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    // Fail fast on a bad predictor or dataset before starting processes; the predictor also
+    // fixes the observation width (UAW-PCG: 42).
+    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    load_scenarios(data, &cfg.env)?;
+    // The resolved config is what the actors read and what every checkpoint records.
+    let resolved = toml::to_string(&cfg)?;
+    let resolved_path = run_dir.join("config.toml");
+    std::fs::write(&resolved_path, &resolved)?;
+
+    let stop = install_stop_handler();
+    let exe = std::env::current_exe()?;
+    let connect = cfg.zenoh.listen[0].replace("0.0.0.0", "127.0.0.1");
+    let mut children = Vec::new();
+    for i in 0..cfg.run.actors {
+        let id = format!("actor-{i}");
+        let log = std::fs::File::create(run_dir.join("logs").join(format!("{id}.log")))?;
+        let mut cmd = Command::new(&exe);
+        if let Some(d) = data {
+            cmd.arg("--data").arg(d);
+        }
+        cmd.args(["actor", "--config"]).arg(&resolved_path).args(["--connect", &connect, "--actor-id", &id, "--index", &i.to_string()]);
+        cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+        let child = cmd.spawn().with_context(|| format!("cannot start {id}"))?;
+        tracing::info!("started {id} (pid {})", child.id());
+        children.push((id, child));
+    }
+    let batch = cfg.run.actors * cfg.actor.envs;
+    let result = learner_run(&cfg, resolved, run_dir.clone(), args.steps, args.resume, batch, !args.quiet, stop);
+    for (id, child) in children {
+        reap(child, &id, Duration::from_secs(10));
+    }
+    let summary = result?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    println!("metrics: {}; plot them with `crowdnav plot {}`", run_dir.join("metrics.jsonl").display(), run_dir.display());
+    Ok(())
+}

@@ -1,0 +1,115 @@
+//! End-to-end: `crowdnav train` with real actor processes over real zenoh on loopback.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn data_dir() -> PathBuf {
+    std::env::var_os("CROWDNAV_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("crowdnav-e2e-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A tiny run: `actors` × 2 envs × 8 steps per update, `fast` network.
+fn config(dir: &Path, name: &str, actors: usize) -> PathBuf {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[run]\nname = \"{name}-{pid}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = {actors}\n\n\
+             [actor]\nenvs = 2\nconnect_timeout_s = 60\n\n[learner]\ncheckpoint_every = 2\n\n[ppo]\nsteps = 8\nepochs = 2\n\n\
+             [zenoh]\nlisten = [\"tcp/127.0.0.1:0\"]\n",
+            pid = std::process::id()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+fn train(config: &Path, run_dir: &Path, steps: u64, resume: bool) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_crowdnav"));
+    cmd.args(["train", "--quiet", "--config"]).arg(config).arg("--run-dir").arg(run_dir).args(["--steps", &steps.to_string()]);
+    if resume {
+        cmd.arg("--resume");
+    }
+    let out = cmd.env("CROWDNAV_DATA_DIR", data_dir()).env("CROWDNAV_LOG", "warn").output().unwrap();
+    let logs: String = std::fs::read_dir(run_dir.join("logs"))
+        .map(|d| d.flatten().map(|e| std::fs::read_to_string(e.path()).unwrap_or_default()).collect())
+        .unwrap_or_default();
+    assert!(out.status.success(), "train failed:\n{}\nactor logs:\n{logs}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn metrics(run_dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn two_actors_train_checkpoint_and_resume() {
+    let dir = temp_dir("two");
+    let cfg = config(&dir, "e2e", 2);
+    let run = dir.join("run");
+    // 3 updates of 2 actors × 2 envs × 8 steps = 32 env steps each.
+    train(&cfg, &run, 96, false);
+    let m = metrics(&run);
+    assert_eq!(m.len(), 3);
+    for (i, line) in m.iter().enumerate() {
+        // Version k+1 is trained on chunks collected with version k: the actors applied every
+        // new version (sync mode admits the current version only).
+        assert_eq!(line["version"], i as u64 + 1);
+        assert_eq!(line["env_steps"], 32 * (i as u64 + 1));
+        assert_eq!(line["rejected"], 0);
+        assert!(line["policy_loss"].as_f64().unwrap().is_finite());
+        assert_eq!(line["samples"], 32);
+    }
+    // Checkpoints at version 2 (every 2 updates) and at exit (3); `latest` names the newest.
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "00000003");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/00000003/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["counters"]["version"], 3);
+    assert_eq!(manifest["counters"]["env_steps"], 96);
+    assert_eq!(manifest["network"], "fast");
+    assert!(run.join("checkpoints/00000002/model.bpk").is_file());
+
+    // Resume continues the counters (and the optimizer state) from the checkpoint.
+    train(&cfg, &run, 160, true);
+    let m = metrics(&run);
+    assert_eq!(m.len(), 5);
+    assert_eq!(m[3]["version"], 4);
+    assert_eq!(m[3]["env_steps"], 128);
+    assert_eq!(m[4]["env_steps"], 160);
+    assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap().trim(), "00000005");
+
+    // The learning curves render.
+    let out = Command::new(env!("CARGO_BIN_EXE_crowdnav")).arg("plot").arg(&run).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(run.join("learning_curves.png").is_file());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn same_seed_one_actor_gives_identical_losses() {
+    let run_once = |tag: &str| {
+        let dir = temp_dir(tag);
+        let cfg = config(&dir, tag, 1);
+        let run = dir.join("run");
+        train(&cfg, &run, 32, false);
+        let m = metrics(&run);
+        std::fs::remove_dir_all(dir).ok();
+        m.iter().map(|l| (l["policy_loss"].as_f64().unwrap(), l["value_loss"].as_f64().unwrap())).collect::<Vec<_>>()
+    };
+    let a = run_once("det-a");
+    let b = run_once("det-b");
+    assert_eq!(a.len(), 2);
+    assert_eq!(a, b);
+}

@@ -1,0 +1,307 @@
+//! `crowdnav-transport`: the zenoh data plane between actors and the learner.
+//!
+//! Key expressions live under `crowdnav/<run>/`: actors publish rollout chunks on
+//! `rollouts/<actor>`, the learner broadcasts versioned, chunked weights on `weights` and answers
+//! late joiners on the queryable `weights/latest`. Locally every process is a zenoh peer on
+//! loopback with multicast scouting off (no daemon); scaled out, peers connect to zenoh routers.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
+use crowdnav_proto::{Message, WeightsAssembler, WeightsChunk, split_weights};
+use serde::{Deserialize, Serialize};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+use zenoh::query::ConsolidationMode;
+
+/// Weights travel in pieces of this size: small enough to interleave with rollouts.
+pub const WEIGHT_CHUNK_BYTES: usize = 256 * 1024;
+/// The largest weights blob an actor accepts (the paper network is about 10 MB).
+pub const MAX_WEIGHTS_BYTES: u64 = 256 << 20;
+
+/// How a process joins the zenoh network (TOML section `[zenoh]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohConfig {
+    /// `peer` (local runs) or `client` (behind a router).
+    pub mode: String,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (the learner's, or routers').
+    pub connect: Vec<String>,
+    /// Multicast scouting finds peers on the LAN; off by default (explicit endpoints only).
+    pub multicast_scouting: bool,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false }
+    }
+}
+
+impl ZenohConfig {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            matches!(self.mode.as_str(), "peer" | "client" | "router"),
+            "config field `zenoh.mode`: `{}`, allowed values: peer, client, router",
+            self.mode
+        );
+        for e in self.listen.iter().chain(&self.connect) {
+            e.parse::<zenoh::config::EndPoint>()
+                .map_err(|err| anyhow::anyhow!("config field `zenoh.listen/connect`: bad endpoint `{e}`: {err}"))?;
+        }
+        Ok(())
+    }
+
+    fn to_zenoh(&self) -> anyhow::Result<zenoh::Config> {
+        self.validate()?;
+        let mut c = zenoh::Config::default();
+        let set = |c: &mut zenoh::Config, key: &str, value: String| {
+            c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+        };
+        set(&mut c, "mode", serde_json::to_string(&self.mode)?)?;
+        set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
+        // Keep retrying the connect endpoints forever: actors may start before the learner.
+        set(&mut c, "connect/timeout_ms", "-1".into())?;
+        set(&mut c, "connect/exit_on_failure", "false".into())?;
+        Ok(c)
+    }
+}
+
+/// Opens a zenoh session (needs a multi-thread tokio runtime).
+pub async fn open(cfg: &ZenohConfig) -> anyhow::Result<zenoh::Session> {
+    let c = cfg.to_zenoh()?;
+    zenoh::open(c).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session ({cfg:?}): {e}"))
+}
+
+/// The key expressions of one training run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    run: String,
+}
+
+impl Keys {
+    /// `run` becomes one key-expression chunk, so it may not contain `/`, `*`, `$`, `?` or `#`.
+    pub fn new(run: &str) -> anyhow::Result<Keys> {
+        anyhow::ensure!(
+            !run.is_empty() && !run.contains(['/', '*', '$', '?', '#']),
+            "run name `{run}`: must be non-empty without / * $ ? #"
+        );
+        Ok(Keys { run: run.to_string() })
+    }
+    pub fn rollouts(&self, actor: &str) -> String {
+        format!("crowdnav/{}/rollouts/{actor}", self.run)
+    }
+    pub fn all_rollouts(&self) -> String {
+        format!("crowdnav/{}/rollouts/*", self.run)
+    }
+    pub fn weights(&self) -> String {
+        format!("crowdnav/{}/weights", self.run)
+    }
+    pub fn latest_weights(&self) -> String {
+        format!("crowdnav/{}/weights/latest", self.run)
+    }
+    pub fn stats(&self, actor: &str) -> String {
+        format!("crowdnav/{}/stats/{actor}", self.run)
+    }
+    pub fn all_stats(&self) -> String {
+        format!("crowdnav/{}/stats/*", self.run)
+    }
+    /// Run-wide commands from the learner (`stop`).
+    pub fn control(&self) -> String {
+        format!("crowdnav/{}/control", self.run)
+    }
+}
+
+/// An actor's view of the learner's run-wide commands.
+pub struct ControlListener {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    stop: Arc<AtomicBool>,
+}
+
+impl ControlListener {
+    /// Set once the learner has said `stop`.
+    pub fn flag(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
+    }
+}
+
+pub async fn control_subscriber(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<ControlListener> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let subscriber = session
+        .declare_subscriber(keys.control())
+        .callback(move |sample| {
+            if sample.payload().to_bytes().as_ref() == b"stop" {
+                flag.store(true, Ordering::Relaxed);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("declare control subscriber: {e}"))?;
+    Ok(ControlListener { _subscriber: subscriber, stop })
+}
+
+/// Tells every actor of the run to finish.
+pub async fn send_stop(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<()> {
+    session.put(keys.control(), "stop").await.map_err(|e| anyhow::anyhow!("send stop: {e}"))
+}
+
+/// The learner's side of weight distribution: broadcasts each new version and answers
+/// `weights/latest` queries with the newest one.
+pub struct WeightsBroadcaster {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    latest: Arc<Mutex<Vec<Vec<u8>>>>,
+    _queryable: zenoh::query::Queryable<()>,
+}
+
+impl WeightsBroadcaster {
+    pub async fn new(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<WeightsBroadcaster> {
+        let publisher = session
+            .declare_publisher(keys.weights())
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(|e| anyhow::anyhow!("declare weights publisher: {e}"))?;
+        let latest: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+        let answer = latest.clone();
+        let key = keys.latest_weights();
+        let reply_key = key.clone();
+        let queryable = session
+            .declare_queryable(key)
+            .callback(move |query| {
+                let chunks = answer.lock().expect("weights lock").clone();
+                for c in chunks {
+                    if let Err(e) = query.reply(reply_key.clone(), c).wait() {
+                        tracing::warn!("weights/latest reply failed: {e}");
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
+        Ok(WeightsBroadcaster { publisher, latest, _queryable: queryable })
+    }
+
+    /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
+    pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<()> {
+        let chunks: Vec<Vec<u8>> = split_weights(version, blob, WEIGHT_CHUNK_BYTES).iter().map(|c| c.encode_to_vec()).collect();
+        *self.latest.lock().expect("weights lock") = chunks.clone();
+        for c in chunks {
+            self.publisher.put(c).await.map_err(|e| anyhow::anyhow!("publish weights v{version}: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// The newest complete weights an actor has received.
+pub type LatestWeights = tokio::sync::watch::Receiver<Option<(u64, Arc<Vec<u8>>)>>;
+
+/// The actor's side: a subscriber that reassembles broadcast versions in the background, so the
+/// env-stepping thread only ever swaps in a finished, verified blob.
+pub struct WeightsListener {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    rx: LatestWeights,
+    tx: Arc<tokio::sync::watch::Sender<Option<(u64, Arc<Vec<u8>>)>>>,
+}
+
+impl WeightsListener {
+    pub async fn new(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<WeightsListener> {
+        let (tx, rx) = tokio::sync::watch::channel(None);
+        let tx = Arc::new(tx);
+        let sink = tx.clone();
+        let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
+        let subscriber = session
+            .declare_subscriber(keys.weights())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                let chunk = match WeightsChunk::decode(bytes.as_ref()) {
+                    Ok(c) => c,
+                    Err(e) => return tracing::warn!("undecodable weights chunk: {e}"),
+                };
+                offer(&sink, &assembler, chunk);
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("declare weights subscriber: {e}"))?;
+        Ok(WeightsListener { _subscriber: subscriber, rx, tx })
+    }
+
+    pub fn latest(&self) -> LatestWeights {
+        self.rx.clone()
+    }
+
+    /// Asks the learner for its newest weights (late joiners), retrying until `deadline`.
+    pub async fn fetch_latest(&self, session: &zenoh::Session, keys: &Keys, deadline: Duration) -> anyhow::Result<u64> {
+        let start = tokio::time::Instant::now();
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            if let Some((v, _)) = self.rx.borrow().as_ref() {
+                return Ok(*v);
+            }
+            let replies = session
+                .get(keys.latest_weights())
+                .consolidation(ConsolidationMode::None)
+                .timeout(Duration::from_secs(5))
+                .await
+                .map_err(|e| anyhow::anyhow!("query weights/latest: {e}"))?;
+            let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    if let Ok(c) = WeightsChunk::decode(sample.payload().to_bytes().as_ref()) {
+                        offer(&self.tx, &assembler, c);
+                    }
+                }
+            }
+            if let Some((v, _)) = self.rx.borrow().as_ref() {
+                return Ok(*v);
+            }
+            anyhow::ensure!(start.elapsed() < deadline, "no weights from the learner within {deadline:?} ({})", keys.latest_weights());
+            tokio::time::sleep(backoff).await;
+            backoff = (backoff * 2).min(Duration::from_secs(2));
+        }
+    }
+}
+
+/// Feeds a chunk to an assembler and publishes a completed version if it is newer.
+fn offer(tx: &tokio::sync::watch::Sender<Option<(u64, Arc<Vec<u8>>)>>, assembler: &Mutex<WeightsAssembler>, chunk: WeightsChunk) {
+    let done = assembler.lock().expect("assembler lock").push(chunk);
+    match done {
+        Ok(Some((version, blob))) => {
+            tx.send_if_modified(|cur| {
+                if cur.as_ref().is_none_or(|(v, _)| version > *v) {
+                    *cur = Some((version, Arc::new(blob)));
+                    true
+                } else {
+                    false
+                }
+            });
+        }
+        Ok(None) => {}
+        Err(e) => tracing::warn!("dropped weights: {e}"),
+    }
+}
+
+/// Declares the publisher an actor sends its rollout chunks on (reliable, blocking on congestion:
+/// a slow learner slows the actor down instead of losing data).
+pub async fn rollout_publisher(session: &zenoh::Session, keys: &Keys, actor: &str) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(keys.rollouts(actor))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow::anyhow!("declare rollout publisher: {e}"))
+        .context("rollout publisher")
+}
+
+/// The learner's rollout subscriber: a bounded FIFO, so a full learner pushes back on the actors.
+pub async fn rollout_subscriber(
+    session: &zenoh::Session,
+    keys: &Keys,
+    capacity: usize,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>> {
+    session
+        .declare_subscriber(keys.all_rollouts())
+        .with(zenoh::handlers::FifoChannel::new(capacity))
+        .await
+        .map_err(|e| anyhow::anyhow!("declare rollout subscriber: {e}"))
+}
