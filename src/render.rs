@@ -1189,6 +1189,7 @@ mod tests {
             predictor: None,
             dropout: crowdnav_predictor::DropoutMode::On,
             config: None,
+            checkpoint: None,
         };
         let cfg = pa.env_config().unwrap();
         let set = load_scenarios(Some(&data_dir()), &cfg).expect("the HBS dataset (set CROWDNAV_DATA_DIR)");
@@ -1232,6 +1233,7 @@ mod tests {
             predictor: Some("uaw-pcg".into()),
             dropout: crowdnav_predictor::DropoutMode::Seeded,
             config: None,
+            checkpoint: None,
         };
         let cfg = pa.env_config().unwrap();
         assert!(cfg.uncertainty_aware && cfg.features_per_pedestrian() == 42);
