@@ -41,6 +41,8 @@ struct Slot {
     /// prediction phase).
     finishing: Option<EpisodeTracker>,
     pending: Option<Transition>,
+    /// This step's result, built inside the parallel passes.
+    result: Option<VecStep>,
     terminal_pos: [f32; 2],
     forecasts: Vec<PedestrianForecast>,
 }
@@ -53,6 +55,17 @@ impl Slot {
         }
         self.cursor += 1;
         self.order[self.cursor - 1]
+    }
+
+    /// Records the finished transition in the episode tracker (once its reward is final).
+    fn conclude(&mut self) {
+        let t = self.pending.take().expect("stepped");
+        let episode = if t.done {
+            self.finishing.take().expect("a finished episode has its tracker").record(&t, self.terminal_pos, 0.0)
+        } else {
+            self.tracker.record(&t, self.terminal_pos, 0.0)
+        };
+        self.result = Some(VecStep { transition: t, episode });
     }
 
     /// Resets to the next scenario; the previous episode's tracker moves to `finishing`.
@@ -98,7 +111,7 @@ impl VecEnv {
             let mut order: Vec<usize> = (0..scenarios.len()).collect();
             order.shuffle(&mut rng);
             let tracker = EpisodeTracker::new(0, [0.0; 2]);
-            slots.push(Slot { env, order, cursor: 0, rng, tracker, finishing: None, pending: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
+            slots.push(Slot { env, order, cursor: 0, rng, tracker, finishing: None, pending: None, result: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
         }
         let predictor = slots[0].env.predictor().cloned();
         let mut v = VecEnv { slots, predictor, pool, results: Vec::with_capacity(n) };
@@ -145,26 +158,19 @@ impl VecEnv {
                     }
                     slot.start_episode();
                 }
-                if !batched {
-                    // Without a predictor there is nothing to batch: observe in the same pass.
-                    slot.env.observe(None);
-                }
                 slot.pending = Some(t);
+                if !batched {
+                    // Without a predictor there is nothing to batch: finish in the same pass.
+                    slot.env.observe(None);
+                    slot.conclude();
+                }
             })
         });
         if batched {
             self.predict_and_observe();
         }
         self.results.clear();
-        for slot in &mut self.slots {
-            let t = slot.pending.take().expect("stepped");
-            let episode = if t.done {
-                slot.finishing.take().expect("a finished episode has its tracker").record(&t, slot.terminal_pos, 0.0)
-            } else {
-                slot.tracker.record(&t, slot.terminal_pos, 0.0)
-            };
-            self.results.push(VecStep { transition: t, episode });
-        }
+        self.results.extend(self.slots.iter_mut().map(|s| s.result.take().expect("concluded")));
         &self.results
     }
 
@@ -187,6 +193,7 @@ impl VecEnv {
                         t.pred_reward = r;
                         t.reward = t.env_reward + r;
                     }
+                    slot.conclude();
                 }
             })
         });
