@@ -90,6 +90,29 @@ fn two_actors_train_checkpoint_and_resume() {
     assert_eq!(m[4]["env_steps"], 160);
     assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap().trim(), "00000005");
 
+    // The trained checkpoint drives the evaluation (deterministic mean action), with the JSON
+    // every planner prints.
+    let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(["eval", "--planner", "policy", "--split", "validation", "--format", "json", "--checkpoint"])
+        .arg(&run)
+        .env("CROWDNAV_DATA_DIR", data_dir())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["planner"], "policy");
+    assert_eq!(s["episodes"], 48);
+    let rates = ["success_rate", "collision_rate", "timeout_rate"].iter().map(|k| s[k].as_f64().unwrap()).sum::<f64>();
+    assert!((rates - 1.0).abs() < 1e-9);
+    let bad = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(["eval", "--planner", "policy", "--checkpoint"])
+        .arg(dir.join("nowhere"))
+        .env("CROWDNAV_DATA_DIR", data_dir())
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no checkpoint there"));
+
     // The learning curves render.
     let out = Command::new(env!("CARGO_BIN_EXE_crowdnav")).arg("plot").arg(&run).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
