@@ -69,7 +69,7 @@ pub enum PredictionArg {
 }
 
 /// The models `--predictor` knows by name (anything else must be a weights file).
-pub const PREDICTOR_NAMES: &str = "uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg";
+pub const PREDICTOR_NAMES: &str = "uaw-pcg, pcg-itsc2023 (alias pcg), crowdnav-uaw-pcg, crowdnav-pcg";
 
 /// How to build the env and the planner: shared by `eval` and `render`.
 #[derive(clap::Args, Debug, Clone)]

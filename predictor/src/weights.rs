@@ -154,7 +154,10 @@ impl Pretrained {
         }
     }
 
+    /// By name; `pcg` is an alias of `pcg-itsc2023`, the RL code's uncertainty-unaware PCG (the
+    /// paper's NLL-only PCG e196 is not shipped).
     pub fn parse(name: &str) -> Option<Pretrained> {
+        let name = if name == "pcg" { "pcg-itsc2023" } else { name };
         [Pretrained::UawPcg, Pretrained::PcgItsc2023, Pretrained::CrowdnavUawPcg, Pretrained::CrowdnavPcg].into_iter().find(|p| p.name() == name)
     }
 
