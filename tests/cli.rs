@@ -195,7 +195,7 @@ fn predictor_eval_reproduces_the_dropout_off_table_ii_row() {
 fn bad_predictor_choices_are_refused_clearly() {
     fails_with(
         &["eval", "--planner", "goal-seek", "--prediction", "inferred", "--predictor", "nope"],
-        "uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg",
+        "uaw-pcg, pcg-itsc2023 (alias pcg), crowdnav-uaw-pcg, crowdnav-pcg",
     );
     fails_with(&["eval", "--planner", "goal-seek", "--predictor", "uaw-pcg"], "--prediction inferred");
     fails_with(&["eval", "--planner", "human-driver", "--prediction", "inferred"], "drop --prediction");
