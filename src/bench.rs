@@ -16,6 +16,9 @@ pub enum Command {
     Env(EnvArgs),
     /// MPC solve time per step over a split (median and p99 in ms), with the given predictions.
     Mpc(MpcArgs),
+    /// Env steps per second of the whole local system (actors + predictor + learning) over a short
+    /// `crowdnav train` run, against the arithmetic floor at this machine's measured matmul rate.
+    Train(TrainBenchArgs),
     /// PCG / UAW-PCG inference time per env step: faithful (one env, every pedestrian every
     /// step), worst case (60 pedestrians) and amortised over a batched training rollout.
     Predictor(crowdnav_predictor::cli::BenchArgs),
@@ -80,6 +83,7 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
     match cmd {
         Command::Env(args) => bench_env(args, data),
         Command::Mpc(args) => bench_mpc(args, data),
+        Command::Train(args) => bench_train(args, data),
         Command::Predictor(args) => crowdnav_predictor::cli::run_bench(args.with_data_dir(data)),
     }
 }
@@ -180,6 +184,146 @@ fn bench_env(args: EnvArgs, data: Option<&Path>) -> anyhow::Result<()> {
                 &[row("single env", &report.single_env), row("vec env", &report.vec_env)],
             );
             println!("speed-up {:.2}x on {} threads, observation width {}", report.speedup, threads, report.observation_width);
+        }
+    }
+    Ok(())
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainBenchArgs {
+    /// The run configuration to measure (e.g. deploy/configs/no_pred.toml).
+    #[arg(long, value_name = "FILE", default_value = "deploy/local.toml")]
+    config: std::path::PathBuf,
+    /// PPO updates to time (the first one, with process start-up, is not counted).
+    #[arg(long, default_value_t = 6)]
+    updates: u64,
+    /// Override the config's network.
+    #[arg(long, value_enum)]
+    network: Option<crate::train::Network>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+}
+
+#[derive(Serialize)]
+struct TrainReport {
+    benchmark: &'static str,
+    config: String,
+    network: &'static str,
+    prediction: &'static str,
+    actors: usize,
+    envs_per_update: usize,
+    updates_timed: usize,
+    /// Whole system, after the first update.
+    env_steps_per_s: f64,
+    update_s_mean: f64,
+    /// This machine's f32 matmul rate (burn flex, 256³), GFLOP/s.
+    matmul_gflops: f64,
+    /// FLOPs per env step: acting (policy forward), prediction (11 LSTM steps per present
+    /// pedestrian, if any), PPO (epochs × ≈3 forward passes per sample).
+    flops_acting: f64,
+    flops_prediction: f64,
+    flops_ppo: f64,
+    /// env steps/s if every FLOP ran at the matmul rate on one core.
+    floor_env_steps_per_s: f64,
+    /// measured / floor.
+    fraction_of_floor: f64,
+}
+
+/// f32 matmul GFLOP/s of this machine through burn (one 256×256×256 product, repeated).
+fn matmul_gflops() -> f64 {
+    use burn::tensor::{Device, Tensor};
+    let dev = Device::flex();
+    let a = Tensor::<2>::ones([256, 256], &dev);
+    let b = Tensor::<2>::ones([256, 256], &dev);
+    let _ = a.clone().matmul(b.clone()).into_data();
+    let n = 40;
+    let t0 = Instant::now();
+    for _ in 0..n {
+        let _ = a.clone().matmul(b.clone()).into_data();
+    }
+    (n as f64 * 2.0 * 256f64.powi(3)) / t0.elapsed().as_secs_f64() / 1e9
+}
+
+fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let mut cfg = Config::load(Some(&args.config))?;
+    if let Some(n) = args.network {
+        cfg.run.network = n;
+    }
+    let dir = std::env::temp_dir().join(format!("crowdnav-bench-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    cfg.run.name = format!("bench-{}", std::process::id());
+    cfg.zenoh.listen = vec!["tcp/127.0.0.1:0".into()];
+    cfg.learner.checkpoint_every = 0;
+    let batch = cfg.run.actors * cfg.actor.envs;
+    let cfg_path = dir.join("bench.toml");
+    std::fs::write(&cfg_path, toml::to_string(&cfg)?)?;
+    let steps = (args.updates + 1) * (batch * cfg.ppo.steps) as u64;
+    let exe = std::env::current_exe()?;
+    let mut cmd = std::process::Command::new(exe);
+    if let Some(d) = data {
+        cmd.arg("--data").arg(d);
+    }
+    let out = cmd
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg_path)
+        .arg("--run-dir")
+        .arg(dir.join("run"))
+        .args(["--steps", &steps.to_string()])
+        .output()?;
+    anyhow::ensure!(out.status.success(), "the benchmark run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("run/metrics.jsonl"))?
+        .lines()
+        .map(serde_json::from_str)
+        .collect::<Result<_, _>>()?;
+    let _ = std::fs::remove_dir_all(&dir);
+    anyhow::ensure!(lines.len() >= 2, "the run made {} updates; need at least 2", lines.len());
+    let f = |l: &serde_json::Value, k: &str| l[k].as_f64().unwrap_or(f64::NAN);
+    let (first, last) = (&lines[0], &lines[lines.len() - 1]);
+    let env_steps_per_s = (f(last, "env_steps") - f(first, "env_steps")) / (f(last, "wall_s") - f(first, "wall_s"));
+    let timed = &lines[1..];
+    let update_s_mean = timed.iter().map(|l| f(l, "update_s")).sum::<f64>() / timed.len() as f64;
+
+    let mut env = cfg.env.clone();
+    crate::train::predictor_for(&mut env, &cfg.run, data)?;
+    let policy = cfg.run.network.config(env.features_per_pedestrian());
+    // HBS averages (design doc): 7.6 present, 4.1 visible pedestrians per step.
+    let flops_acting = policy.flops_per_step(&[4]) as f64;
+    let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };
+    let flops_ppo = cfg.ppo.epochs as f64 * 3.0 * flops_acting;
+    let gflops = matmul_gflops();
+    let floor = gflops * 1e9 / (flops_acting + flops_prediction + flops_ppo);
+    let report = TrainReport {
+        benchmark: "train",
+        config: args.config.display().to_string(),
+        network: cfg.run.network.name(),
+        prediction: env.prediction.name(),
+        actors: cfg.run.actors,
+        envs_per_update: batch,
+        updates_timed: timed.len(),
+        env_steps_per_s,
+        update_s_mean,
+        matmul_gflops: gflops,
+        flops_acting,
+        flops_prediction,
+        flops_ppo,
+        floor_env_steps_per_s: floor,
+        fraction_of_floor: env_steps_per_s / floor,
+    };
+    match args.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
+        Format::Table => {
+            print_table(
+                &["network", "prediction", "env steps/s", "update s", "floor steps/s", "of floor"],
+                &[vec![
+                    report.network.to_string(),
+                    report.prediction.to_string(),
+                    format!("{:.0}", report.env_steps_per_s),
+                    format!("{:.3}", report.update_s_mean),
+                    format!("{:.0}", report.floor_env_steps_per_s),
+                    format!("{:.1} %", 100.0 * report.fraction_of_floor),
+                ]],
+            );
         }
     }
     Ok(())
