@@ -68,6 +68,9 @@ pub struct RunSettings {
     pub predictor: Option<String>,
     /// Dropout of the predictor at inference: on (the authors'), seeded, off.
     pub predictor_dropout: crowdnav_predictor::DropoutMode,
+    /// A file holding the run's shared key: actors sign rollout chunks (HMAC-SHA256) and the
+    /// learner rejects unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
+    pub hmac_key_file: Option<PathBuf>,
 }
 
 impl Default for RunSettings {
@@ -80,8 +83,21 @@ impl Default for RunSettings {
             actors: 2,
             predictor: None,
             predictor_dropout: crowdnav_predictor::DropoutMode::On,
+            hmac_key_file: None,
         }
     }
+}
+
+/// The run's shared rollout key: `CROWDNAV_HMAC_KEY`, else `[run].hmac_key_file`, else none.
+fn hmac_key(run: &RunSettings) -> anyhow::Result<Option<Vec<u8>>> {
+    if let Some(k) = std::env::var_os("CROWDNAV_HMAC_KEY") {
+        return Ok(Some(k.into_encoded_bytes()));
+    }
+    let Some(path) = &run.hmac_key_file else { return Ok(None) };
+    let key = std::fs::read(path).with_context(|| format!("config field `run.hmac_key_file`: cannot read {}", path.display()))?;
+    let key = key.trim_ascii().to_vec();
+    anyhow::ensure!(key.len() >= 16, "config field `run.hmac_key_file`: {} holds {} bytes; use at least 16", path.display(), key.len());
+    Ok(Some(key))
 }
 
 /// SIGINT / SIGTERM set this; the learner finishes its update, checkpoints and stops the actors.
@@ -210,6 +226,7 @@ fn learner_run(cfg: &Config, toml_text: String, run_dir: PathBuf, steps: Option<
         resume,
         stop,
         progress,
+        hmac_key: hmac_key(&cfg.run)?,
     })
 }
 
@@ -249,6 +266,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
         settings: cfg.actor.clone(),
         sync: cfg.learner.max_policy_lag == 0,
         stop: install_stop_handler(),
+        hmac_key: hmac_key(&cfg.run)?,
     })
 }
 

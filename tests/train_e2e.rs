@@ -19,10 +19,13 @@ fn temp_dir(name: &str) -> PathBuf {
 /// A tiny run: `actors` × 2 envs × 8 steps per update, `fast` network.
 fn config(dir: &Path, name: &str, actors: usize) -> PathBuf {
     let path = dir.join("run.toml");
+    // Chunks are signed with a shared key: the learner's `rejected == 0` shows every signature held.
+    let key = dir.join("hmac.key");
+    std::fs::write(&key, "an e2e test key, 32 bytes long!\n").unwrap();
     std::fs::write(
         &path,
         format!(
-            "[run]\nname = \"{name}-{pid}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = {actors}\n\n\
+            "[run]\nname = \"{name}-{pid}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = {actors}\nhmac_key_file = {key:?}\n\n\
              [actor]\nenvs = 2\nconnect_timeout_s = 60\n\n[learner]\ncheckpoint_every = 2\n\n[ppo]\nsteps = 8\nepochs = 2\n\n\
              [zenoh]\nlisten = [\"tcp/127.0.0.1:0\"]\n",
             pid = std::process::id()

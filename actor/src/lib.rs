@@ -49,6 +49,8 @@ pub struct ActorRun {
     /// Sync mode: wait for the next version after each chunk (exact on-policy PPO).
     pub sync: bool,
     pub stop: Arc<AtomicBool>,
+    /// Shared key: chunks are signed with HMAC-SHA256 when set.
+    pub hmac_key: Option<Vec<u8>>,
 }
 
 /// A random incarnation id: chunks of an earlier process with the same actor id are stale.
@@ -90,7 +92,10 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     while !stopped() {
         let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
         env_steps += (a.steps * b) as u64;
-        let msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
+        let mut msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
+        if let Some(key) = &a.hmac_key {
+            crowdnav_proto::sign_chunk(&mut msg, key);
+        }
         sequence += 1;
         rt.block_on(async { publisher.put(msg.encode_to_vec()).await }).map_err(|e| anyhow::anyhow!("publish rollout: {e}"))?;
         tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());

@@ -61,6 +61,8 @@ pub struct LearnerRun {
     pub resume: bool,
     pub stop: Arc<AtomicBool>,
     pub progress: bool,
+    /// Shared key: chunks without a valid HMAC are rejected.
+    pub hmac_key: Option<Vec<u8>>,
 }
 
 /// What a finished (or stopped) run reached.
@@ -130,6 +132,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         max_policy_lag: r.settings.max_policy_lag,
         max_envs: 4096,
         capacity: r.settings.ingest_capacity.max(1),
+        hmac_key: r.hmac_key.clone(),
     });
     store.set_version(counters.version);
 

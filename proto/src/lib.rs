@@ -65,6 +65,30 @@ pub fn sha256(bytes: &[u8]) -> Vec<u8> {
     Sha256::digest(bytes).to_vec()
 }
 
+type HmacSha256 = hmac::Hmac<Sha256>;
+
+/// The HMAC-SHA256 of a chunk's encoding with its `hmac` field empty.
+fn chunk_mac(chunk: &RolloutChunk, key: &[u8]) -> HmacSha256 {
+    use hmac::{KeyInit, Mac};
+    let mut unsigned = chunk.clone();
+    unsigned.hmac = Default::default();
+    let mut mac = HmacSha256::new_from_slice(key).expect("HMAC takes keys of any length");
+    mac.update(&unsigned.encode_to_vec());
+    mac
+}
+
+/// Signs a rollout chunk with the run's shared key (actors do this when a key is configured).
+pub fn sign_chunk(chunk: &mut RolloutChunk, key: &[u8]) {
+    use hmac::Mac;
+    chunk.hmac = chunk_mac(chunk, key).finalize().into_bytes().to_vec().into();
+}
+
+/// Whether a chunk carries a valid signature for `key` (constant-time comparison).
+pub fn verify_chunk(chunk: &RolloutChunk, key: &[u8]) -> bool {
+    use hmac::Mac;
+    chunk_mac(chunk, key).verify_slice(&chunk.hmac).is_ok()
+}
+
 /// Splits a weights blob into chunks of at most `chunk_bytes`, each carrying the blob's sha256.
 pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<WeightsChunk> {
     let digest = sha256(blob);
@@ -192,6 +216,22 @@ mod tests {
         let mut big = split_weights(7, &blob, 4096).remove(0);
         big.total_bytes = 1 << 40;
         assert!(a.push(big).is_err());
+    }
+
+    #[test]
+    fn signed_chunks_verify_and_tampering_is_detected() {
+        let mut c = RolloutChunk { actor_id: "a".into(), sequence: 3, rewards: Some(Tensor::from_f32(&[2], &[1.0, 2.0])), ..Default::default() };
+        assert!(!verify_chunk(&c, b"key"), "unsigned");
+        sign_chunk(&mut c, b"key");
+        assert_eq!(c.hmac.len(), 32);
+        assert!(verify_chunk(&c, b"key"));
+        assert!(!verify_chunk(&c, b"other key"));
+        let mut t = c.clone();
+        t.sequence = 4;
+        assert!(!verify_chunk(&t, b"key"));
+        // The signature survives the wire.
+        let back = RolloutChunk::decode(c.encode_to_vec().as_slice()).unwrap();
+        assert!(verify_chunk(&back, b"key"));
     }
 
     #[test]

@@ -30,6 +30,8 @@ pub struct AdmissionConfig {
     pub max_envs: usize,
     /// Chunks held at most; `is_full` tells the ingest loop to wait.
     pub capacity: usize,
+    /// The run's shared key: when set, every chunk must carry a valid HMAC-SHA256.
+    pub hmac_key: Option<Vec<u8>>,
 }
 
 /// One admitted chunk, decoded into flat arrays (shapes in the proto's comments).
@@ -74,6 +76,8 @@ pub enum Reject {
     OldIncarnation { got: u64, current: u64 },
     #[error("sequence {got} already seen (last {last})")]
     Duplicate { got: u64, last: u64 },
+    #[error("missing or invalid HMAC (the run requires signed chunks)")]
+    Unauthenticated,
 }
 
 impl Reject {
@@ -87,6 +91,7 @@ impl Reject {
             Reject::FromTheFuture { .. } => "future_version",
             Reject::OldIncarnation { .. } => "old_incarnation",
             Reject::Duplicate { .. } => "duplicate",
+            Reject::Unauthenticated => "unauthenticated",
         }
     }
 }
@@ -192,6 +197,11 @@ impl ReplayStore {
             return Err(Reject::Oversized { bytes: bytes.len(), limit: self.cfg.max_chunk_bytes });
         }
         let c = RolloutChunk::decode(bytes).map_err(|e| Reject::Malformed(format!("undecodable: {e}")))?;
+        if let Some(key) = &self.cfg.hmac_key {
+            if !crowdnav_proto::verify_chunk(&c, key) {
+                return Err(Reject::Unauthenticated);
+            }
+        }
         let (t, b) = (c.steps as usize, c.envs as usize);
         if t != self.cfg.steps {
             return Err(Reject::Malformed(format!("{t} steps, the learner trains on {}", self.cfg.steps)));

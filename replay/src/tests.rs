@@ -7,7 +7,7 @@ const D: usize = 2;
 const H: usize = 4;
 
 fn cfg() -> AdmissionConfig {
-    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4 }
+    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4, hmac_key: None }
 }
 
 fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -> RolloutChunk {
@@ -98,6 +98,20 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
     assert_eq!(s.stats().rejected["malformed"], 7);
     assert_eq!(s.stats().rejected["stale"], 1);
     admit(&mut s, &good).unwrap();
+}
+
+#[test]
+fn unsigned_or_badly_signed_chunks_are_refused_when_a_key_is_set() {
+    let mut s = ReplayStore::new(AdmissionConfig { hmac_key: Some(b"run key".to_vec()), ..cfg() });
+    let c = chunk("a", 1, 0, 0, 1);
+    assert_eq!(admit(&mut s, &c).unwrap_err().kind(), "unauthenticated");
+    let mut forged = c.clone();
+    crowdnav_proto::sign_chunk(&mut forged, b"guessed key");
+    assert_eq!(admit(&mut s, &forged).unwrap_err().kind(), "unauthenticated");
+    let mut signed = c.clone();
+    crowdnav_proto::sign_chunk(&mut signed, b"run key");
+    admit(&mut s, &signed).unwrap();
+    assert_eq!(s.stats().rejected["unauthenticated"], 2);
 }
 
 #[test]
