@@ -12,8 +12,8 @@ pub mod planner;
 pub mod prediction;
 pub mod scenario;
 pub mod sim;
-#[cfg(test)]
-mod testkit;
+#[cfg(any(test, feature = "test-support"))]
+pub mod testkit;
 pub mod vec_env;
 
 /// Observed history length H (frames), fixed by the dataset windows the predictors are trained on.

@@ -1,11 +1,29 @@
-//! Hand-built scenarios for unit tests: a CSV in the HBS format written from a few tracks, run
-//! through the real loader and extraction so the tests exercise the same path as the dataset.
+//! Test support (feature `test-support`): hand-built scenarios — a CSV in the HBS format written
+//! from a few tracks, run through the real loader and extraction so tests exercise the same path
+//! as the dataset — and the lookup of the shared dataset and golden files.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::dataset::Dataset;
 use crate::scenario::{Scenario, ScenarioSet, SplitConfig};
+
+/// The data directory: `CROWDNAV_DATA_DIR` (as CI sets it), else the repository's
+/// `../shared/data`.
+pub fn data_dir() -> PathBuf {
+    let shared = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    crate::data_dir::locate(None)
+        .ok()
+        .or_else(|| Some(shared).filter(|d| d.join(crate::data_dir::HBS_FILE).is_file()))
+        .expect("hbs.csv not found: set CROWDNAV_DATA_DIR (CI sets it to ../shared/data)")
+}
+
+/// The golden files: `CROWDNAV_GOLDEN_DIR`, else beside the data directory.
+pub fn golden_dir() -> PathBuf {
+    let d = std::env::var_os("CROWDNAV_GOLDEN_DIR").map(PathBuf::from).unwrap_or_else(|| data_dir().join("../golden"));
+    assert!(d.join("README.md").is_file(), "golden files not found at {}", d.display());
+    d
+}
 
 /// One track: label, id, and `(frame, x, y, vx, vy)` rows.
 pub struct Track {

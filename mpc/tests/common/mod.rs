@@ -3,23 +3,16 @@
 
 #![allow(dead_code)]
 
-use std::path::Path;
 use std::sync::Arc;
 
-use crowdnav_env::scenario::SplitConfig;
 use crowdnav_env::{
-    CrowdEnv, Dataset, EnvConfig, HORIZON, PedestrianForecast, PredictionMode, PredictionRequest, Scenario, ScenarioSet,
+    CrowdEnv, EnvConfig, HORIZON, PedestrianForecast, PredictionMode, PredictionRequest, Scenario,
     TrajectoryPredictor,
 };
 use crowdnav_mpc::{MpcConfig, MpcPlanner, MpcVariant};
 use nalgebra::{Matrix2, Vector2};
 
-/// One track: label, id, rows `(frame, x, y, vx, vy)`.
-pub struct Track {
-    pub label: &'static str,
-    pub id: u32,
-    pub rows: Vec<(u32, f32, f32, f32, f32)>,
-}
+pub use crowdnav_env::testkit::Track;
 
 /// The AV starts at frame 5 at (0, 0) heading +x at 2 m/s; its goal (the ego's last position) is (40, 0).
 pub const START_FRAME: u32 = 5;
@@ -54,23 +47,7 @@ pub fn stand_then_walk(id: u32, x: f32, y: f32, t_go: f32, vx: f32, vy: f32) -> 
 pub fn scenarios(peds: Vec<Track>) -> Arc<Vec<Arc<Scenario>>> {
     let mut tracks = vec![ego()];
     tracks.extend(peds);
-    let mut rows: Vec<(u32, u32, f32, f32, &str, f32, f32)> = Vec::new();
-    for t in &tracks {
-        for &(f, x, y, vx, vy) in &t.rows {
-            rows.push((t.id, f, x, y, t.label, vx, vy));
-        }
-    }
-    rows.sort_by_key(|r| (r.0, r.1));
-    let mut text = String::from("frame_id,agent_id,pos_x,pos_y,label,scene_id,timestamp,vel_x,vel_y\n");
-    for (id, f, x, y, label, vx, vy) in rows {
-        text += &format!("{f},{id},{x},{y},{label},0,{},{vx},{vy}\n", f as f32 * 0.5);
-    }
-    // The extraction drops the recording's last frame: add one far-away pedestrian row there.
-    text += &format!("{},999999,500,500,ped,0,0,0,0\n", LAST_FRAME + 1);
-    let data = Dataset::parse(Path::new("synthetic.csv"), &text).expect("synthetic CSV parses");
-    let cfg = SplitConfig { dropped_tail: 0, excluded: vec![], ..SplitConfig::default() };
-    let set = ScenarioSet::extract(&data, &cfg).expect("synthetic scenarios extract");
-    Arc::new(set.scenarios.into_iter().map(Arc::new).collect())
+    crowdnav_env::testkit::scenarios(&tracks)
 }
 
 /// Constant velocity from the current data row, Σ_k = (scale·(0.2 + 0.15k))²·I for k = 1…6.

@@ -1,30 +1,13 @@
 //! Locating the shared dataset, weights and golden files.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 use crowdnav_env::data_dir;
 use crowdnav_predictor::data::WindowSet;
 use crowdnav_predictor::{Params, Pretrained};
 
-fn shared() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
-}
-
-/// The data directory: `CROWDNAV_DATA_DIR` (as CI sets it), else `../shared/data`.
-pub fn data_dir() -> PathBuf {
-    data_dir::locate(None)
-        .ok()
-        .or_else(|| Some(shared().join("data")).filter(|d| d.join(data_dir::HBS_FILE).is_file()))
-        .expect("hbs.csv not found: set CROWDNAV_DATA_DIR (CI sets it to ../shared/data)")
-}
-
-pub fn golden_dir() -> PathBuf {
-    let d = std::env::var_os("CROWDNAV_GOLDEN_DIR").map(PathBuf::from).unwrap_or_else(|| data_dir().join("../golden"));
-    assert!(d.join("README.md").is_file(), "golden files not found at {}", d.display());
-    d
-}
+pub use crowdnav_env::testkit::{data_dir, golden_dir};
 
 pub fn params(p: Pretrained) -> Params {
     Params::load(&p.path(&data_dir())).expect("published weights load")
