@@ -149,7 +149,7 @@ impl PlannerArgs {
         let path = self.checkpoint.as_ref().ok_or_else(|| {
             anyhow::anyhow!("--planner policy needs --checkpoint PATH (a run dir, its checkpoints/, latest, or a version dir)")
         })?;
-        let manifest = crowdnav_learner::checkpoint::load(path)?.manifest;
+        let (_, manifest) = crowdnav_learner::checkpoint::read_manifest(path)?;
         let cfg: Config = toml::from_str(&manifest.config_toml).with_context(|| format!("{}: its training config", path.display()))?;
         Ok(Some(cfg))
     }
@@ -204,7 +204,7 @@ impl PlannerArgs {
             PlannerArg::GoalSeek => (Box::new(GoalSeek { speed_fraction: self.speed_fraction }), None),
             PlannerArg::Policy => {
                 let path = self.checkpoint.as_ref().expect("checked by env_config");
-                (Box::new(crate::policy_planner::PolicyPlanner::load(path)?.planner), None)
+                (Box::new(crate::policy_planner::PolicyPlanner::load(path)?), None)
             }
             p => {
                 let variant = p.mpc().expect("the other planners are MPC");

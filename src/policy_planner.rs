@@ -19,27 +19,21 @@ pub struct PolicyPlanner {
     label: String,
 }
 
-/// A loaded checkpoint's planner.
-pub struct Loaded {
-    pub planner: PolicyPlanner,
-}
-
 impl PolicyPlanner {
     /// Loads and verifies a checkpoint (a run dir, its `checkpoints/`, `latest`, or one version).
-    pub fn load(path: &Path) -> anyhow::Result<Loaded> {
+    pub fn load(path: &Path) -> anyhow::Result<PolicyPlanner> {
         let c = crowdnav_learner::checkpoint::load(path)?;
         let network = Network::parse(&c.manifest.network)?;
         let policy = network.config(c.manifest.spatial_width);
         let device = Device::flex();
         let model = crowdnav_policy::from_bytes(&policy, &c.model, &device)?;
-        let planner = PolicyPlanner {
+        Ok(PolicyPlanner {
             model,
             device,
             hidden: vec![0.0; policy.hidden],
             mask: 0.0,
             label: format!("policy(v{})", c.manifest.counters.version),
-        };
-        Ok(Loaded { planner })
+        })
     }
 }
 

@@ -118,12 +118,18 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     Ok(latest.parent().expect("a file has a parent").join(name))
 }
 
-/// Loads and verifies a checkpoint (every file against its manifest hash).
-pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
+/// Reads a checkpoint's manifest only (no model bytes): what callers need to pick a config.
+pub fn read_manifest(path: &Path) -> anyhow::Result<(PathBuf, Manifest)> {
     let dir = resolve(path)?;
     let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).with_context(|| format!("cannot read {}/{MANIFEST_FILE}", dir.display()))?;
     let manifest: Manifest = serde_json::from_str(&text).with_context(|| format!("{}/{MANIFEST_FILE} is not a crowdnav manifest", dir.display()))?;
     anyhow::ensure!(manifest.format == FORMAT, "{}: checkpoint format {} (this build reads {FORMAT})", dir.display(), manifest.format);
+    Ok((dir, manifest))
+}
+
+/// Loads and verifies a checkpoint (every file against its manifest hash).
+pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
+    let (dir, manifest) = read_manifest(path)?;
     let read = |name: &str| -> anyhow::Result<Vec<u8>> {
         let bytes = std::fs::read(dir.join(name)).with_context(|| format!("cannot read {}/{name}", dir.display()))?;
         let want = manifest.files.iter().find(|(n, _)| n == name).map(|(_, h)| h.as_str());
