@@ -9,6 +9,7 @@ mod output;
 mod plot;
 mod policy_planner;
 mod render;
+mod router;
 mod scenarios;
 mod train;
 
@@ -60,6 +61,8 @@ enum Command {
     Learner(train::LearnerArgs),
     /// Run one actor process that connects to a learner or zenoh router.
     Actor(train::ActorArgs),
+    /// Run a zenoh router that the learner and actors of a multi-machine run connect to.
+    Router(router::Args),
     /// Learning curves of a run directory as a PNG.
     Plot(plot::Args),
 }
@@ -86,6 +89,7 @@ fn main() {
         Command::Train(a) => train::train(a, data),
         Command::Learner(a) => train::learner(a, data),
         Command::Actor(a) => train::actor(a, data),
+        Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Predictor(c) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
     };

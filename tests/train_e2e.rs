@@ -1,38 +1,14 @@
 //! End-to-end: `crowdnav train` with real actor processes over real zenoh on loopback.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::Command;
 
-fn data_dir() -> PathBuf {
-    std::env::var_os("CROWDNAV_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
-}
+use common::{data_dir, metrics, temp_dir};
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("crowdnav-e2e-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// A tiny run: `actors` × 2 envs × 8 steps per update, `fast` network.
-fn config(dir: &Path, name: &str, actors: usize) -> PathBuf {
-    let path = dir.join("run.toml");
-    // Chunks are signed with a shared key: the learner's `rejected == 0` shows every signature held.
-    let key = dir.join("hmac.key");
-    std::fs::write(&key, "an e2e test key, 32 bytes long!\n").unwrap();
-    std::fs::write(
-        &path,
-        format!(
-            "[run]\nname = \"{name}-{pid}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = {actors}\nhmac_key_file = {key:?}\n\n\
-             [actor]\nenvs = 2\nconnect_timeout_s = 60\n\n[learner]\ncheckpoint_every = 2\n\n[ppo]\nsteps = 8\nepochs = 2\n\n\
-             [zenoh]\nlisten = [\"tcp/127.0.0.1:0\"]\n",
-            pid = std::process::id()
-        ),
-    )
-    .unwrap();
-    path
+fn config(dir: &Path, name: &str, actors: usize) -> std::path::PathBuf {
+    common::config(dir, name, actors, "checkpoint_every = 2")
 }
 
 fn train(config: &Path, run_dir: &Path, steps: u64, resume: bool) {
@@ -46,14 +22,6 @@ fn train(config: &Path, run_dir: &Path, steps: u64, resume: bool) {
         .map(|d| d.flatten().map(|e| std::fs::read_to_string(e.path()).unwrap_or_default()).collect())
         .unwrap_or_default();
     assert!(out.status.success(), "train failed:\n{}\nactor logs:\n{logs}", String::from_utf8_lossy(&out.stderr));
-}
-
-fn metrics(run_dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 #[test]

@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use crowdnav_env::{EnvConfig, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
-use crowdnav_transport::{Keys, WeightsListener, ZenohConfig};
+use crowdnav_transport::{Keys, Weights, WeightsListener, ZenohConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -26,11 +26,15 @@ pub struct ActorSettings {
     pub threads: usize,
     /// How long to wait for the learner's first weights, s.
     pub connect_timeout_s: f64,
+    /// Sync mode: after waiting this long for the next version, send the last chunk again (same
+    /// sequence number: a learner that has it rejects the copy as a duplicate), in case it was
+    /// lost while a link was down.
+    pub resend_after_s: f64,
 }
 
 impl Default for ActorSettings {
     fn default() -> Self {
-        ActorSettings { envs: 8, threads: 1, connect_timeout_s: 120.0 }
+        ActorSettings { envs: 8, threads: 1, connect_timeout_s: 120.0, resend_after_s: 10.0 }
     }
 }
 
@@ -53,12 +57,6 @@ pub struct ActorRun {
     pub hmac_key: Option<Vec<u8>>,
 }
 
-/// A random incarnation id: chunks of an earlier process with the same actor id are stale.
-fn incarnation() -> u64 {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)
-}
-
 /// Runs the actor until `stop` is set or the learner says stop.
 pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
@@ -77,7 +75,7 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     tracing::info!("{}: got policy version {first}", a.actor_id);
     let device = Device::flex();
     let mut latest = listener.latest();
-    let (mut version, mut model) = load_latest(&latest, &a.policy, &device)?;
+    let (mut held, mut model) = load_latest(&latest, &a.policy, &device)?;
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
     let b = venv.len();
@@ -85,23 +83,28 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let mut h = vec![0.0f32; b * hidden];
     let mut masks = vec![1.0f32; b];
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0xac70_7200);
-    let inc = incarnation();
+    let inc = crowdnav_proto::new_incarnation();
     let mut sequence = 0u64;
     let mut env_steps = 0u64;
     let t_start = Instant::now();
     while !stopped() {
         let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
         env_steps += (a.steps * b) as u64;
+        let version = held.version;
         let mut msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
         if let Some(key) = &a.hmac_key {
             crowdnav_proto::sign_chunk(&mut msg, key);
         }
         sequence += 1;
-        rt.block_on(async { publisher.put(msg.encode_to_vec()).await }).map_err(|e| anyhow::anyhow!("publish rollout: {e}"))?;
+        let bytes = msg.encode_to_vec();
+        let send = |bytes: &[u8]| rt.block_on(async { publisher.put(bytes.to_vec()).await }).map_err(|e| anyhow::anyhow!("publish rollout: {e}"));
+        send(&bytes)?;
         tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());
         // New weights are applied between chunks only; in sync mode the next chunk waits for them.
-        let newer = |w: &Option<(u64, Arc<Vec<u8>>)>| w.as_ref().is_some_and(|(v, _)| *v > version);
+        // A restarted learner (another incarnation) is followed even to a lower version.
+        let newer = |w: &Option<Weights>| w.as_ref().is_some_and(|w| w.learner != held.learner || w.version > held.version);
         if a.sync {
+            let (mut waited, mut since_sent) = (Instant::now(), Instant::now());
             loop {
                 if stopped() {
                     return Ok(());
@@ -110,10 +113,25 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
                 if matches!(got, Ok(Ok(_))) {
                     break;
                 }
+                // A broadcast missed while the link was down must not stall us: ask now and then.
+                if waited.elapsed() > Duration::from_secs(2) {
+                    if let Err(e) = rt.block_on(listener.query_latest(&session, &keys)) {
+                        tracing::debug!("{}: weights/latest: {e}", a.actor_id);
+                    }
+                    waited = Instant::now();
+                }
+                if since_sent.elapsed().as_secs_f64() > a.settings.resend_after_s {
+                    tracing::info!("{}: no version after {} for {:.0} s; sending chunk {} again", a.actor_id, held.version, a.settings.resend_after_s, sequence - 1);
+                    send(&bytes)?;
+                    since_sent = Instant::now();
+                }
             }
         }
         if newer(&latest.borrow()) {
-            (version, model) = load_latest(&latest, &a.policy, &device)?;
+            (held, model) = load_latest(&latest, &a.policy, &device)?;
+            if held.version <= version {
+                tracing::info!("{}: new learner incarnation; continuing at its policy version {}", a.actor_id, held.version);
+            }
         }
         latest.mark_unchanged();
     }
@@ -121,10 +139,11 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn load_latest(latest: &crowdnav_transport::LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(u64, PolicyNet)> {
-    let (v, blob) = latest.borrow().clone().ok_or_else(|| anyhow::anyhow!("no weights yet"))?;
-    let model = crowdnav_policy::from_bytes(cfg, &blob, device)?;
-    Ok((v, model))
+/// The newest weights: their identity (blob dropped) and the network built from them.
+fn load_latest(latest: &crowdnav_transport::LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(Weights, PolicyNet)> {
+    let w = latest.borrow().clone().ok_or_else(|| anyhow::anyhow!("no weights yet"))?;
+    let model = crowdnav_policy::from_bytes(cfg, &w.blob, device)?;
+    Ok((Weights { blob: Arc::default(), ..w }, model))
 }
 
 /// T steps of B envs, as the learner needs them.
@@ -142,6 +161,8 @@ struct Chunk {
     next_values: Vec<f32>,
     hidden0: Vec<f32>,
     episodes: Vec<EpisodeStats>,
+    /// x_T, for a learner that re-evaluates V(x_T) with newer weights (async mode).
+    bootstrap: Option<ObsBatch>,
 }
 
 /// Collects one chunk (spec §6's rollout loop), carrying the GRU state and masks across chunks.
@@ -170,6 +191,7 @@ fn collect(
         next_values: Vec::new(),
         hidden0: h.clone(),
         episodes: Vec::new(),
+        bootstrap: None,
     };
     for _ in 0..steps {
         let obs = ObsBatch::from_observations(&venv.envs().map(|e| e.observation()).collect::<Vec<_>>());
@@ -201,25 +223,29 @@ fn collect(
     c.masks.extend_from_slice(masks);
     let last = ObsBatch::from_observations(&venv.envs().map(|e| e.observation()).collect::<Vec<_>>());
     c.next_values = model.act(&last, h, masks, device).value;
+    c.bootstrap = Some(last);
     c
 }
 
 impl Chunk {
     fn into_message(self, actor: &str, incarnation: u64, sequence: u64, version: u64, hidden: usize) -> RolloutChunk {
         let (t, b, d) = (self.steps, self.envs, self.width);
-        let slots = self.obs.iter().map(|o| o.slots).max().unwrap_or(1);
-        let mut robot = Vec::with_capacity(t * b * 9);
-        let mut spatial = Vec::with_capacity(t * b * slots * d);
-        let mut visible = Vec::with_capacity(t * b);
-        for o in &self.obs {
-            robot.extend_from_slice(&o.robot);
-            for e in 0..b {
-                let rows = &o.spatial[e * o.slots * d..(e + 1) * o.slots * d];
-                spatial.extend_from_slice(rows);
-                spatial.resize(spatial.len() + (slots - o.slots) * d, PAD);
-                visible.push(o.detected[e] as f32);
+        let slots = self.obs.iter().chain(&self.bootstrap).map(|o| o.slots).max().unwrap_or(1);
+        // Observations as [.., B, 9], [.., B, slots, D], [.., B], every one padded to `slots`.
+        let flatten = |obs: &[ObsBatch]| {
+            let (mut robot, mut spatial, mut visible) = (Vec::new(), Vec::new(), Vec::new());
+            for o in obs {
+                robot.extend_from_slice(&o.robot);
+                for e in 0..b {
+                    spatial.extend_from_slice(&o.spatial[e * o.slots * d..(e + 1) * o.slots * d]);
+                    spatial.resize(spatial.len() + (slots - o.slots) * d, PAD);
+                    visible.push(o.detected[e] as f32);
+                }
             }
-        }
+            (robot, spatial, visible)
+        };
+        let (robot, spatial, visible) = flatten(&self.obs);
+        let boot = self.bootstrap.as_ref().map(|o| flatten(std::slice::from_ref(o)));
         RolloutChunk {
             actor_id: actor.into(),
             incarnation,
@@ -240,6 +266,9 @@ impl Chunk {
             hidden: Some(Tensor::from_f32(&[b, hidden], &self.hidden0)),
             episodes: self.episodes,
             hmac: Default::default(),
+            bootstrap_robot: boot.as_ref().map(|(r, _, _)| Tensor::from_f32(&[b, 9], r)),
+            bootstrap_spatial: boot.as_ref().map(|(_, s, _)| Tensor::from_f32(&[b, slots, d], s)),
+            bootstrap_visible: boot.as_ref().map(|(_, _, v)| Tensor::from_f32(&[b], v)),
         }
     }
 }

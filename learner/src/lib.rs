@@ -2,7 +2,7 @@
 //! replay store, runs the PPO update (`ppo.rs`, one file, top to bottom) on burn's autodiff CPU
 //! device, broadcasts each new policy version, writes checkpoints and metrics.
 
-pub mod checkpoint;
+pub use crowdnav_checkpoint as checkpoint;
 pub mod ppo;
 pub mod run;
 

@@ -2,10 +2,17 @@
 //! by GAE with the authors' time-out handling, advantage normalisation, then epochs of
 //! minibatches of whole env sequences with the clipped surrogate and the clipped value loss,
 //! global gradient-norm clipping and Adam. Read it against the spec's pseudo-code.
+//!
+//! Async mode (spec §14.2) changes only what enters the loss for chunks that an older policy
+//! version μ collected: a pre-pass re-runs the current weights θ_k over the chunk (log π_θk, V_θk,
+//! V_θk(x_T)), V-trace replaces GAE, and the decoupled objective weighs the clipped surrogate
+//! (centred on θ_k) by w = π_θk/μ. Chunks of the current version take the sync path unchanged,
+//! so at zero lag an update is bit-for-bit the sync one.
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
-use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, global_grad_norm_clip, log_prob};
+use burn::module::Module;
+use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, global_grad_norm_clip, log_prob, log_prob_slice};
 use crowdnav_replay::Rollout;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -38,6 +45,25 @@ pub struct PpoConfig {
     pub lr_decay_updates: usize,
     /// Fix (off by default): bootstrap V at time-outs instead of treating them as terminal.
     pub bootstrap_timeouts: bool,
+    /// Async mode: truncation ρ̄ of V-trace's TD weights ρ_t = min(ρ̄, π_θk/μ).
+    pub vtrace_rho_bar: f32,
+    /// Async mode: truncation c̄ of V-trace's traces c_t = λ·min(c̄, π_θk/μ).
+    pub vtrace_c_bar: f32,
+    /// Async mode: truncation of the decoupled-PPO weights w_t = min(w̄, π_θk/μ).
+    pub behaviour_weight_max: f32,
+    /// Async mode: the policy-gradient advantage of lagged chunks.
+    pub pg_advantage: PgAdvantage,
+}
+
+/// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PgAdvantage {
+    /// `A_t = v_t − V(x_t)`: the V-trace-corrected GAE; with ρ = c/λ = 1 it is GAE(γ, λ) exactly.
+    Gae,
+    /// IMPALA's `A_t = ρ_t·(r_t + γ·m_{t+1}·v_{t+1} − V(x_t))`, as in the spec's §14.2 formula (a
+    /// one-step advantage: at zero lag it is not GAE).
+    Impala,
 }
 
 impl Default for PpoConfig {
@@ -60,6 +86,10 @@ impl Default for PpoConfig {
             lr_decay_start: 5000,
             lr_decay_updates: 83_333,
             bootstrap_timeouts: false,
+            vtrace_rho_bar: 1.0,
+            vtrace_c_bar: 1.0,
+            behaviour_weight_max: 1.0,
+            pg_advantage: PgAdvantage::Gae,
         }
     }
 }
@@ -79,6 +109,11 @@ impl PpoConfig {
         if self.clip <= 0.0 || self.max_grad_norm <= 0.0 {
             return bad("clip/max_grad_norm", "must be positive".into());
         }
+        for (f, v) in [("vtrace_rho_bar", self.vtrace_rho_bar), ("vtrace_c_bar", self.vtrace_c_bar), ("behaviour_weight_max", self.behaviour_weight_max)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(f, format!("{v}, must be a positive number"));
+            }
+        }
         Ok(())
     }
 
@@ -97,24 +132,53 @@ impl PpoConfig {
 /// episode; time-outs are terminal too unless `bootstrap_timeouts` (then the value of the
 /// time-out state is used as if the episode went on). Returns `returns[t] = A_t + V_t`.
 pub fn gae(rewards: &[f32], values: &[f32], next_value: f32, masks: &[f32], timeouts: &[f32], cfg: &PpoConfig) -> Vec<f32> {
+    vtrace(rewards, values, next_value, masks, timeouts, None, cfg).0
+}
+
+/// V-trace (IMPALA; spec §14.2) over one env sequence, with the masks and time-outs of [`gae`]:
+/// `a_t = v_t − V_t = ρ_t·δ_t + γ·λ·m_{t+1}·c̄_t·a_{t+1}`, with `ρ_t = min(ρ̄, π/μ)` and
+/// `c̄_t = min(c̄, π/μ)` from `log_ratio[t] = log π_θk(a_t|x_t) − log μ(a_t|x_t)`.
+/// `None` is on-policy (ρ = c̄ = 1): then the arithmetic is GAE's, operation for operation.
+/// Returns the value targets `v_t` and the policy-gradient advantages of `cfg.pg_advantage`.
+pub fn vtrace(
+    rewards: &[f32],
+    values: &[f32],
+    next_value: f32,
+    masks: &[f32],
+    timeouts: &[f32],
+    log_ratio: Option<&[f32]>,
+    cfg: &PpoConfig,
+) -> (Vec<f32>, Vec<f32>) {
     let t_len = rewards.len();
     assert_eq!(masks.len(), t_len + 1);
-    let mut returns = vec![0.0; t_len];
+    let truncated = |t: usize, bar: f32| log_ratio.map_or(1.0, |l| l[t].exp().min(bar));
+    let mut targets = vec![0.0; t_len];
+    let mut pg = vec![0.0; t_len];
     let mut g = 0.0f32;
     for t in (0..t_len).rev() {
+        let rho = truncated(t, cfg.vtrace_rho_bar);
+        // The one-step target of IMPALA's advantage: r_t + γ·m·v_{t+1}.
+        let one_step;
         g = if cfg.bootstrap_timeouts && timeouts[t] == 1.0 {
             // The state after a time-out is never observed (auto-reset): V(s_t) stands in for
             // it, and the chain to the next episode is cut.
-            rewards[t] + cfg.gamma * values[t] - values[t]
+            one_step = rewards[t] + cfg.gamma * values[t];
+            rho * (rewards[t] + cfg.gamma * values[t] - values[t])
         } else {
             let v_next = if t + 1 < t_len { values[t + 1] } else { next_value };
+            let target_next = if t + 1 < t_len { targets[t + 1] } else { next_value };
             let m = masks[t + 1];
+            one_step = rewards[t] + cfg.gamma * m * target_next;
             let delta = rewards[t] + cfg.gamma * v_next * m - values[t];
-            delta + cfg.gamma * cfg.lambda * m * g
+            rho * delta + cfg.gamma * cfg.lambda * m * (truncated(t, cfg.vtrace_c_bar) * g)
         };
-        returns[t] = g + values[t];
+        targets[t] = g + values[t];
+        pg[t] = match (log_ratio, cfg.pg_advantage) {
+            (None, _) | (_, PgAdvantage::Gae) => g,
+            (Some(_), PgAdvantage::Impala) => rho * (one_step - values[t]),
+        };
     }
-    returns
+    (targets, pg)
 }
 
 /// (A − mean)/(std + 1e-5) over the whole batch, std with Bessel's correction (spec §7).
@@ -130,6 +194,10 @@ pub fn normalise(adv: &mut [f32]) {
 
 /// The clipped surrogate `L_π = −mean(min(ρ·Â, clip(ρ, 1±ε)·Â))` and the clipped value loss
 /// `L_V = ½·mean(max((V − R)², (V_old + clip(V − V_old, ±ε_V) − R)²))` (spec §8); also ρ.
+/// With `weights` (async mode) the surrogate is the decoupled one, `−mean(w·min(…))`, where
+/// `old_logp` is the proximal policy θ_k's and `w = π_θk/μ` (truncated) corrects for the
+/// behaviour policy μ (spec §14.2); `None` is the sync loss.
+#[allow(clippy::too_many_arguments)]
 pub fn losses(
     cfg: &PpoConfig,
     logp: Tensor<1>,
@@ -138,11 +206,16 @@ pub fn losses(
     value: Tensor<1>,
     old_value: Tensor<1>,
     returns: Tensor<1>,
+    weights: Option<Tensor<1>>,
 ) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
     let ratio = (logp - old_logp).exp();
     let surr1 = ratio.clone() * adv.clone();
     let surr2 = ratio.clone().clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * adv;
-    let policy_loss = surr1.min_pair(surr2).mean().neg();
+    let surrogate = surr1.min_pair(surr2);
+    let policy_loss = match weights {
+        None => surrogate.mean().neg(),
+        Some(w) => (surrogate * w).mean().neg(),
+    };
     let value_loss = if cfg.clipped_value_loss {
         let v_clip = old_value.clone() + (value.clone() - old_value).clamp(-cfg.value_clip, cfg.value_clip);
         let a = (value - returns.clone()).square();
@@ -165,14 +238,34 @@ pub struct UpdateStats {
     pub approx_kl: f64,
     pub lr: f64,
     pub samples: usize,
+    /// Versions the batch's chunks lag the learner: mean over env sequences, and the largest.
+    pub policy_lag_mean: f64,
+    pub policy_lag_max: u64,
+    /// Over the samples of lagged chunks only (0 when none): mean |log π_θk/μ| and the fraction
+    /// of decoupled weights truncated at `behaviour_weight_max` — the size of the correction.
+    pub behaviour_log_ratio_abs: f64,
+    pub behaviour_truncated_fraction: f64,
 }
 
-/// One env sequence of a batch, with its returns and advantages.
+/// One env sequence of a batch, with what its loss needs.
 struct Sequence<'a> {
     r: &'a Rollout,
     env: usize,
     returns: Vec<f32>,
     adv: Vec<f32>,
+    /// The proximal policy's log π(a_t|x_t) and V(x_t): the actor's for a current chunk,
+    /// re-evaluated with θ_k for a lagged one.
+    old_logp: Vec<f32>,
+    old_v: Vec<f32>,
+    /// Decoupled-PPO weights w_t, for a lagged chunk only.
+    weights: Option<Vec<f32>>,
+}
+
+/// θ_k's view of a lagged chunk (the async pre-pass), time-major `[T·B]` and `[B]`.
+struct Proximal {
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    next_values: Vec<f32>,
 }
 
 /// The learner's network, optimiser and minibatch shuffle.
@@ -197,22 +290,51 @@ impl Ppo {
         Ppo { cfg, policy_cfg, model, optim, device, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5050_4f5f_7368_7566) }
     }
 
-    /// The PPO update on a batch of rollouts of the current policy (update index `j`).
+    /// The PPO update (index `j`, which is also the learner's policy version) on a batch of
+    /// rollouts of the current version (sync) or of versions up to the configured lag (async).
     pub fn update(&mut self, batch: &[Rollout], j: usize) -> UpdateStats {
         let cfg = self.cfg.clone();
         let lr = cfg.learning_rate(j);
         let t_len = cfg.steps;
+        let mut stats = UpdateStats { lr, ..Default::default() };
+        let (mut lagged_samples, mut abs_log_ratio, mut truncated) = (0usize, 0.0f64, 0usize);
 
-        // 1. Returns and advantages per env sequence (spec §7).
+        // 1. Returns and advantages per env sequence (spec §7; V-trace for lagged chunks, §14.2).
         let mut seqs: Vec<Sequence> = Vec::new();
         for r in batch {
+            let lag = (j as u64).saturating_sub(r.policy_version);
+            let proximal = (lag > 0).then(|| self.proximal(r));
             for e in 0..r.envs {
+                stats.policy_lag_mean += lag as f64;
+                stats.policy_lag_max = stats.policy_lag_max.max(lag);
                 let col = |v: &[f32], rows: usize| (0..rows).map(|t| v[t * r.envs + e]).collect::<Vec<f32>>();
-                let (rew, val, msk, tmo) = (col(&r.rewards, t_len), col(&r.values, t_len), col(&r.masks, t_len + 1), col(&r.timeouts, t_len));
-                let returns = gae(&rew, &val, r.next_values[e], &msk, &tmo, &cfg);
-                let adv = returns.iter().zip(&val).map(|(g, v)| g - v).collect();
-                seqs.push(Sequence { r, env: e, returns, adv });
+                let (rew, msk, tmo) = (col(&r.rewards, t_len), col(&r.masks, t_len + 1), col(&r.timeouts, t_len));
+                let behaviour_logp = col(&r.log_probs, t_len);
+                let seq = match &proximal {
+                    None => {
+                        let val = col(&r.values, t_len);
+                        let returns = gae(&rew, &val, r.next_values[e], &msk, &tmo, &cfg);
+                        let adv = returns.iter().zip(&val).map(|(g, v)| g - v).collect();
+                        Sequence { r, env: e, returns, adv, old_logp: behaviour_logp, old_v: val, weights: None }
+                    }
+                    Some(p) => {
+                        let (logp, val) = (col(&p.logp, t_len), col(&p.values, t_len));
+                        let log_ratio: Vec<f32> = logp.iter().zip(&behaviour_logp).map(|(a, b)| a - b).collect();
+                        let (returns, adv) = vtrace(&rew, &val, p.next_values[e], &msk, &tmo, Some(&log_ratio), &cfg);
+                        let weights: Vec<f32> = log_ratio.iter().map(|l| l.exp().min(cfg.behaviour_weight_max)).collect();
+                        lagged_samples += t_len;
+                        abs_log_ratio += log_ratio.iter().map(|l| l.abs() as f64).sum::<f64>();
+                        truncated += log_ratio.iter().filter(|l| l.exp() > cfg.behaviour_weight_max).count();
+                        Sequence { r, env: e, returns, adv, old_logp: logp, old_v: val, weights: Some(weights) }
+                    }
+                };
+                seqs.push(seq);
             }
+        }
+        stats.policy_lag_mean /= seqs.len().max(1) as f64;
+        if lagged_samples > 0 {
+            stats.behaviour_log_ratio_abs = abs_log_ratio / lagged_samples as f64;
+            stats.behaviour_truncated_fraction = truncated as f64 / lagged_samples as f64;
         }
         // 2. One normalisation over the whole batch.
         let mut all: Vec<f32> = seqs.iter().flat_map(|s| s.adv.iter().copied()).collect();
@@ -222,7 +344,7 @@ impl Ppo {
         }
 
         // 3. Epochs of minibatches of whole sequences.
-        let mut stats = UpdateStats { lr, samples: seqs.len() * t_len, ..Default::default() };
+        stats.samples = seqs.len() * t_len;
         let mut order: Vec<usize> = (0..seqs.len()).collect();
         let per_mb = seqs.len().div_ceil(cfg.minibatches);
         let mut n_mb = 0;
@@ -250,6 +372,41 @@ impl Ppo {
         stats
     }
 
+    /// The async pre-pass: θ_k (no autodiff) over a lagged chunk's T steps and x_T, from the
+    /// chunk's stored GRU state, with the same masks the actor used.
+    fn proximal(&self, r: &Rollout) -> Proximal {
+        let (t_len, b, d) = (r.steps, r.envs, self.policy_cfg.spatial_width);
+        let model = self.model.valid();
+        let device = Device::flex();
+        let mut robot = r.robot.clone();
+        let mut spatial = r.spatial.clone();
+        let mut detected: Vec<usize> = r.visible.iter().map(|&n| n as usize).collect();
+        let rows = match &r.bootstrap {
+            Some(x) => {
+                robot.extend_from_slice(&x.robot);
+                spatial.extend_from_slice(&x.spatial);
+                detected.extend(x.visible.iter().map(|&n| n as usize));
+                (t_len + 1) * b
+            }
+            None => t_len * b,
+        };
+        let masks = r.masks[..rows].to_vec();
+        let obs = ObsBatch::new(robot, spatial, detected, r.slots, d);
+        let h0 = Tensor::<2>::from_data(TensorData::new(r.hidden.clone(), [b, self.policy_cfg.hidden]), &device);
+        let out = model.forward_sequence(&obs, h0, Tensor::<1>::from_data(TensorData::new(masks, [rows]), &device));
+        let values = out.value.into_data().try_into_vec::<f32>().expect("f32");
+        let mean = out.mean.into_data().try_into_vec::<f32>().expect("f32");
+        let log_std = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
+        let logp = log_prob_slice(&r.actions, &mean[..t_len * b * 2], &log_std);
+        let next_values = if r.bootstrap.is_some() {
+            values[t_len * b..].to_vec()
+        } else {
+            tracing::warn!("chunk {}/{} lags but carries no x_T: V(x_T) is the actor's", r.actor_id, r.sequence);
+            r.next_values.clone()
+        };
+        Proximal { logp, values: values[..t_len * b].to_vec(), next_values }
+    }
+
     /// One gradient step on G whole sequences: re-run the network over T steps from the stored
     /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8).
     fn minibatch_step(&mut self, group: &[&Sequence], lr: f64) -> UpdateStats {
@@ -263,6 +420,7 @@ impl Ppo {
         let (mut robot, mut spatial, mut detected) = (Vec::with_capacity(rows * 9), Vec::with_capacity(rows * slots * d), Vec::with_capacity(rows));
         let (mut masks, mut actions, mut old_logp, mut old_v, mut ret, mut adv) =
             (vec![0.0; rows], vec![0.0; rows * 2], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows]);
+        let mut weights = group.iter().any(|s| s.weights.is_some()).then(|| vec![1.0f32; rows]);
         for t in 0..t_len {
             for (k, s) in group.iter().enumerate() {
                 let (r, e) = (s.r, s.env);
@@ -275,10 +433,13 @@ impl Ppo {
                 detected.push(r.visible[at] as usize);
                 masks[row] = r.masks[at];
                 actions[2 * row..2 * row + 2].copy_from_slice(&r.actions[2 * at..2 * at + 2]);
-                old_logp[row] = r.log_probs[at];
-                old_v[row] = r.values[at];
+                old_logp[row] = s.old_logp[t];
+                old_v[row] = s.old_v[t];
                 ret[row] = s.returns[t];
                 adv[row] = s.adv[t];
+                if let (Some(w), Some(sw)) = (weights.as_mut(), &s.weights) {
+                    w[row] = sw[t];
+                }
             }
         }
         let h0: Vec<f32> = group.iter().flat_map(|s| s.r.hidden[s.env * hidden..(s.env + 1) * hidden].iter().copied()).collect();
@@ -288,7 +449,8 @@ impl Ppo {
         let out = self.model.forward_sequence(&obs, Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev), t1(masks));
         let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, self.model.log_std());
 
-        let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret));
+        let (policy_loss, value_loss, ratio) =
+            losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
         let entropy = crowdnav_policy::entropy(self.model.log_std());
         let loss = value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef);
 
@@ -310,6 +472,7 @@ impl Ppo {
             approx_kl,
             lr,
             samples: rows,
+            ..Default::default()
         }
     }
 }
@@ -365,7 +528,7 @@ mod tests {
         // ρ = e^{ln 1.5} = 1.5 and e^{ln 0.5} = 0.5; Â = +1 and −2.
         let (lp, old) = ([1.5f32.ln(), 0.5f32.ln()], [0.0, 0.0]);
         let (v, v_old, ret) = ([1.0, 0.0], [0.5, 0.0], [2.0, -1.0]);
-        let (pl, vl, ratio) = losses(&c, t(&lp), t(&old), t(&[1.0, -2.0]), t(&v), t(&v_old), t(&ret));
+        let (pl, vl, ratio) = losses(&c, t(&lp), t(&old), t(&[1.0, -2.0]), t(&v), t(&v_old), t(&ret), None);
         let get = |x: Tensor<1>| x.into_data().try_into_vec::<f32>().unwrap();
         assert!((get(ratio)[0] - 1.5).abs() < 1e-6);
         // min(1.5·1, 1.2·1) = 1.2; min(0.5·−2, 0.8·−2) = −1.6 → L_π = −(1.2 − 1.6)/2 = 0.2
@@ -374,7 +537,7 @@ mod tests {
         // → L_V = ½·(1.69 + 1)/2 = 0.6725
         assert!((get(vl)[0] - 0.6725).abs() < 1e-6);
         let unclipped = PpoConfig { clipped_value_loss: false, ..c.clone() };
-        let (_, vl, _) = losses(&unclipped, t(&lp), t(&old), t(&[1.0, -2.0]), t(&v), t(&v_old), t(&ret));
+        let (_, vl, _) = losses(&unclipped, t(&lp), t(&old), t(&[1.0, -2.0]), t(&v), t(&v_old), t(&ret), None);
         assert!((get(vl)[0] - 0.5).abs() < 1e-6);
     }
 
@@ -388,5 +551,175 @@ mod tests {
         close(60_000, 1.19e-5);
         close(83_332, 5.1e-10);
         assert_eq!(PpoConfig { linear_lr_decay: false, ..c }.learning_rate(60_000), 4e-5);
+    }
+
+    #[test]
+    fn vtrace_at_zero_lag_is_gae_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        use rand::RngExt;
+        for bootstrap_timeouts in [false, true] {
+            let c = PpoConfig { bootstrap_timeouts, ..PpoConfig::default() };
+            let t_len = 30;
+            let rewards: Vec<f32> = (0..t_len).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let values: Vec<f32> = (0..t_len).map(|_| rng.random_range(-5.0..5.0)).collect();
+            let mut masks = vec![1.0; t_len + 1];
+            let mut timeouts = vec![0.0; t_len];
+            (masks[8], masks[21], timeouts[20]) = (0.0, 0.0, 1.0);
+            let ret = gae(&rewards, &values, 0.7, &masks, &timeouts, &c);
+            let (targets, pg) = vtrace(&rewards, &values, 0.7, &masks, &timeouts, Some(&vec![0.0; t_len]), &c);
+            assert_eq!(ret, targets);
+            let adv: Vec<f32> = ret.iter().zip(&values).map(|(g, v)| g - v).collect();
+            let pg_from_targets: Vec<f32> = targets.iter().zip(&values).map(|(g, v)| g - v).collect();
+            assert_eq!(adv, pg_from_targets);
+            // The GAE-form advantage is a_t itself, before the `+ V_t − V_t` round trip.
+            for (a, b) in pg.iter().zip(&adv) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn vtrace_matches_hand_computation_with_truncated_ratios() {
+        // T = 2, γ = 0.9, λ = 0.5; π/μ = 2 at t = 0 (truncated to 1) and 0.5 at t = 1.
+        let c = cfg();
+        let (r, v, next) = ([1.0, 2.0], [0.5, 1.0], 2.0);
+        let log_ratio = [2.0f32.ln(), 0.5f32.ln()];
+        let (targets, pg) = vtrace(&r, &v, next, &[1.0; 3], &[0.0; 2], Some(&log_ratio), &c);
+        // t = 1: ρ = 0.5, δ = 2 + 0.9·2 − 1 = 2.8 → a_1 = 1.4, v_1 = 2.4
+        // t = 0: ρ = 1, c̄ = 1, δ = 1 + 0.9·1 − 0.5 = 1.4 → a_0 = 1.4 + 0.45·1.4 = 2.03, v_0 = 2.53
+        assert!((targets[1] - 2.4).abs() < 1e-6 && (targets[0] - 2.53).abs() < 1e-6, "{targets:?}");
+        assert!((pg[0] - 2.03).abs() < 1e-6 && (pg[1] - 1.4).abs() < 1e-6, "{pg:?}");
+        // IMPALA's one-step form: A_0 = 1·(1 + 0.9·v_1 − 0.5) = 2.66; A_1 = 0.5·(2 + 0.9·2 − 1) = 1.4
+        let impala = PpoConfig { pg_advantage: PgAdvantage::Impala, ..c };
+        let (_, pg) = vtrace(&r, &v, next, &[1.0; 3], &[0.0; 2], Some(&log_ratio), &impala);
+        assert!((pg[0] - 2.66).abs() < 1e-6 && (pg[1] - 1.4).abs() < 1e-6, "{pg:?}");
+    }
+
+    #[test]
+    fn decoupled_loss_with_unit_weights_is_the_sync_loss() {
+        let dev = Device::flex();
+        let t = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &dev);
+        let c = PpoConfig::default();
+        let get = |x: Tensor<1>| x.into_data().try_into_vec::<f32>().unwrap();
+        let (lp, old, adv) = ([0.3, -0.1, 0.05], [0.0, 0.0, 0.1], [1.0, -2.0, 0.5]);
+        let (v, v_old, ret) = ([1.0, 0.0, 2.0], [0.5, 0.0, 1.0], [2.0, -1.0, 1.5]);
+        let sync = losses(&c, t(&lp), t(&old), t(&adv), t(&v), t(&v_old), t(&ret), None);
+        let unit = losses(&c, t(&lp), t(&old), t(&adv), t(&v), t(&v_old), t(&ret), Some(t(&[1.0; 3])));
+        assert_eq!(get(sync.0.clone()), get(unit.0));
+        assert_eq!(get(sync.1), get(unit.1));
+        // Weights scale each sample's surrogate: halving the first one's.
+        let half = losses(&c, t(&lp), t(&old), t(&adv), t(&v), t(&v_old), t(&ret), Some(t(&[0.5, 1.0, 1.0])));
+        let r0 = 0.3f32.exp().min(1.2);
+        assert!((get(half.0)[0] - (get(sync.0)[0] + 0.5 * r0 / 3.0)).abs() < 1e-6);
+    }
+
+    /// A chunk of B envs and T steps that `model` really collected on random observations.
+    fn collected(model: &PolicyNet, pc: &PolicyConfig, version: u64, seed: u64) -> Rollout {
+        use rand::RngExt;
+        let (t_len, b, slots, d) = (PpoConfig::default().steps, 3, 4, pc.spatial_width);
+        let dev = Device::flex();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let log_std = model.log_std().into_data().try_into_vec::<f32>().unwrap();
+        let mut r = Rollout {
+            actor_id: "test".into(),
+            incarnation: 1,
+            sequence: seed,
+            policy_version: version,
+            steps: t_len,
+            envs: b,
+            slots,
+            robot: vec![],
+            spatial: vec![],
+            visible: vec![],
+            actions: vec![],
+            log_probs: vec![],
+            values: vec![],
+            rewards: vec![],
+            masks: vec![],
+            timeouts: vec![],
+            next_values: vec![],
+            hidden: vec![0.0; b * pc.hidden],
+            episodes: vec![],
+            bootstrap: None,
+        };
+        let mut h = r.hidden.clone();
+        let mut m = vec![1.0f32; b];
+        for t in 0..=t_len {
+            let robot: Vec<f32> = (0..b * 9).map(|_| rng.random_range(-3.0..3.0)).collect();
+            let spatial: Vec<f32> = (0..b * slots * d).map(|_| rng.random_range(-3.0..3.0)).collect();
+            let visible: Vec<f32> = (0..b).map(|_| rng.random_range(1..=slots) as f32).collect();
+            let obs = ObsBatch::new(robot.clone(), spatial.clone(), visible.iter().map(|&n| n as usize).collect(), slots, d);
+            let out = model.act(&obs, &h, &m, &dev);
+            r.masks.extend_from_slice(&m);
+            if t == t_len {
+                r.next_values = out.value;
+                r.bootstrap = Some(crowdnav_replay::BootstrapObs { robot, spatial, visible });
+                break;
+            }
+            let a = crowdnav_policy::sample(&out.mean, &log_std, &mut rng);
+            r.log_probs.extend(log_prob_slice(&a, &out.mean, &log_std));
+            r.actions.extend_from_slice(&a);
+            r.values.extend_from_slice(&out.value);
+            r.robot.extend(robot);
+            r.spatial.extend(spatial);
+            r.visible.extend(visible);
+            r.rewards.extend((0..b).map(|_| rng.random_range(-1.0f32..1.0)));
+            let ends = t == 11 || t == 23;
+            r.timeouts.extend((0..b).map(|e| if ends && e == 1 { 1.0 } else { 0.0 }));
+            m = (0..b).map(|e| if ends && e != 2 { 0.0 } else { 1.0 }).collect();
+            h = out.hidden;
+        }
+        r
+    }
+
+    /// What the updated network says about a chunk: its means and values at every step.
+    fn outputs(ppo: &Ppo, r: &Rollout) -> Vec<f32> {
+        let mut probe = ppo.proximal(r);
+        probe.logp.append(&mut probe.values);
+        probe.logp
+    }
+
+    #[test]
+    fn an_update_on_a_lagged_chunk_that_the_current_weights_collected_is_the_sync_update() {
+        // The same data, once labelled with the learner's version (sync path) and once as two
+        // versions old (async pre-pass, V-trace, decoupled loss): μ = π_θk, so every correction
+        // must collapse to identity up to the re-evaluation's rounding.
+        let pc = PolicyConfig::fast(14);
+        let dev = Device::flex().autodiff();
+        let mut sync = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
+        let mut lagged = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
+        let actor_view = sync.model.valid();
+        let batch: Vec<Rollout> = (0..2).map(|i| collected(&actor_view, &pc, 5, i)).collect();
+        let old: Vec<Rollout> = batch.iter().map(|r| Rollout { policy_version: 3, ..r.clone() }).collect();
+        let a = sync.update(&batch, 5);
+        let b = lagged.update(&old, 5);
+        assert_eq!((a.policy_lag_max, b.policy_lag_max), (0, 2));
+        assert!(b.behaviour_log_ratio_abs < 1e-4, "θ_k re-evaluates its own data: {b:?}");
+        assert_eq!(a.behaviour_log_ratio_abs, 0.0);
+        for (x, y, what) in [(a.policy_loss, b.policy_loss, "policy"), (a.value_loss, b.value_loss, "value"), (a.approx_kl, b.approx_kl, "kl")] {
+            assert!((x - y).abs() < 1e-4 * (1.0 + x.abs()), "{what}: {x} vs {y}");
+        }
+        let (oa, ob) = (outputs(&sync, &batch[0]), outputs(&lagged, &batch[0]));
+        let diff = oa.iter().zip(&ob).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "the updated networks differ by up to {diff}");
+        assert!(oa.iter().zip(&outputs(&Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff()), &batch[0])).any(|(x, y)| x != y));
+    }
+
+    #[test]
+    fn a_behaviour_policy_unlike_the_current_one_is_corrected_and_reported() {
+        let pc = PolicyConfig::fast(14);
+        let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
+        let behaviour = pc.init(99, &Device::flex());
+        let batch: Vec<Rollout> = (0..2).map(|i| collected(&behaviour, &pc, 4, i)).collect();
+        let s = ppo.update(&batch, 5);
+        assert_eq!(s.policy_lag_max, 1);
+        assert!(s.behaviour_log_ratio_abs > 1e-3, "{s:?}");
+        assert!(s.behaviour_truncated_fraction > 0.0 && s.behaviour_truncated_fraction < 1.0, "{s:?}");
+        assert!(s.policy_loss.is_finite() && s.value_loss.is_finite());
+        // The same data as if it were current: a different update (no correction).
+        let mut plain = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
+        let current: Vec<Rollout> = batch.iter().map(|r| Rollout { policy_version: 5, ..r.clone() }).collect();
+        let p = plain.update(&current, 5);
+        assert!((p.value_loss - s.value_loss).abs() > 1e-6, "V-trace targets differ from the behaviour's GAE");
     }
 }

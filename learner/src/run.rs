@@ -2,6 +2,8 @@
 //!
 //! Sync mode (the default, exact PPO as in the paper): an update uses chunks of the current
 //! policy version only; actors wait for the new version before collecting again.
+//! Async mode (`[learner] max_policy_lag > 0`): actors never wait; chunks up to that many versions
+//! old are admitted and corrected in the update (`ppo.rs`), and the lag is reported per update.
 
 use std::collections::VecDeque;
 use std::io::Write;
@@ -92,6 +94,8 @@ struct MetricsLine<'a> {
     timeout_rate: f64,
     mean_return: f64,
     rejected: u64,
+    /// Admitted chunks dropped unused because the learner moved past their lag limit.
+    dropped_stale: u64,
 }
 
 pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
@@ -230,11 +234,13 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             timeout_rate: rate("timeout"),
             mean_return: recent.iter().map(|e| e.episode_return as f64).sum::<f64>() / recent.len().max(1) as f64,
             rejected: store.stats().rejected.values().sum(),
+            dropped_stale: store.stats().dropped_stale,
         };
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         bar.set_position(counters.env_steps);
+        let lag = if r.settings.max_policy_lag > 0 { format!(" | lag {:.1}", stats.policy_lag_mean) } else { String::new() };
         bar.set_message(format!(
-            "v{} success {:.2} coll {:.2} | pi {:+.3} V {:.3}",
+            "v{} success {:.2} coll {:.2} | pi {:+.3} V {:.3}{lag}",
             counters.version, line.success_rate, line.collision_rate, stats.policy_loss, stats.value_loss
         ));
         if r.settings.checkpoint_every > 0 && counters.version % r.settings.checkpoint_every == 0 {

@@ -1,15 +1,14 @@
 //! Exact caching of AV-independent predictions.
 //!
-//! A pedestrian's prediction depends on the AV only through the vehicle grid. For each
-//! `(scenario, frame)` the cache keeps the rollout *without* the AV: its predictions and, for
-//! every step and stepped pedestrian, the state the grids used and the AV-free vehicle grid. A
-//! request is answered from the cache when the AV changes no vehicle-grid input anywhere in the
-//! rollout: then every input of every step is identical (by induction over the steps: same
-//! states → same pedestrian grids and displacements; the max-pooled vehicle grid is unchanged
-//! when the AV's `T_max − t` does not exceed the AV-free value of its sector), and the fast path
-//! computes a row identically whatever it is batched with, so the cached result is bit-for-bit
-//! the uncached one. Otherwise the request is recomputed with the AV. Only for dropout `off` and
-//! `seeded` (masks are a function of scenario, frame, pedestrian and step).
+//! A pedestrian's prediction depends on the AV only through the vehicle grids of the rollout.
+//! For each `(scenario, frame)` the cache keeps the trace of the rollout *without* the AV: every
+//! stepped row's state, inputs and output at every step. A request is then run by
+//! [`Engine::run_reusing`], which reuses a row's recorded steps for as long as its inputs equal
+//! the recorded ones (the AV raises none of its vehicle-grid values and no neighbour has left its
+//! recorded state) and computes it, from a replay of its recorded steps, from the first step where
+//! they differ. The fast path computes a row identically whatever it is batched with, so
+//! the result is bit for bit the uncached one. Only for dropout `off` and `seeded` (masks are a
+//! function of scenario, frame, pedestrian and step).
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -17,16 +16,15 @@ use std::sync::{Arc, Mutex};
 
 use crowdnav_env::prediction::{PedestrianForecast, PredictionRequest};
 
-use crate::data::{OBS, STEPS};
-use crate::env_predictor::{history_columns, request_group, request_group_without_av, write_forecasts};
-use crate::grid::{self, Inside, SECTORS};
-use crate::rollout::{Dropout, Engine, Group, PedPrediction, StepRecord};
+use crate::data::STEPS;
+use crate::env_predictor::{request_group, request_group_without_av, write_forecasts};
+use crate::rollout::{Dropout, Engine, Group, RowStep, StepRecord};
 
 #[derive(Debug, Default, Clone, Copy, PartialEq)]
 pub struct CacheStats {
-    /// Requests answered from the cache.
+    /// Predicted pedestrians answered from the cache.
     pub hits: u64,
-    /// Requests recomputed (the AV changed an input).
+    /// Predicted pedestrians recomputed (the AV changed an input of theirs at some step).
     pub misses: u64,
     /// AV-free rollouts computed (cache fills).
     pub fills: u64,
@@ -38,13 +36,9 @@ impl CacheStats {
     }
 }
 
-/// The AV-free rollout of one `(scenario, frame)`.
-#[derive(Debug)]
-struct Entry {
-    /// Per step: `(row, state used by the grids, AV-free vehicle grid)` of the stepped rows.
-    steps: Vec<Vec<(u16, [f32; 4], [f32; SECTORS])>>,
-    preds: Vec<PedPrediction>,
-}
+/// The AV-free rollout of one `(scenario, frame)`: its trace `[step * rows + row]` (`None` where a
+/// row is not stepped), as [`Engine::run_reusing`] takes it.
+type Entry = Vec<Option<RowStep>>;
 
 /// The cache. Bounded: when `capacity` entries are reached it is cleared.
 #[derive(Debug)]
@@ -93,20 +87,18 @@ impl ExactCache {
         };
         if !missing.is_empty() {
             let groups: Vec<Group> = missing.iter().map(|&r| request_group_without_av(&requests[r])).collect();
-            let mut preds = Vec::new();
             let mut trace: Vec<StepRecord> = Vec::new();
-            engine.run(&groups, dropout, &mut preds, Some(&mut trace));
-            let mut steps: Vec<Vec<Vec<(u16, [f32; 4], [f32; SECTORS])>>> = vec![vec![Vec::new(); STEPS]; groups.len()];
+            engine.run(&groups, dropout, &mut Vec::new(), Some(&mut trace));
+            let mut filled: Vec<Entry> = groups.iter().map(|g| vec![None; STEPS * g.n()]).collect();
             for t in &trace {
-                steps[t.group][t.step].push((t.row as u16, t.cur, t.g_veh));
+                filled[t.group][t.step * groups[t.group].n() + t.row] = Some(t.io);
             }
             let mut map = self.map.lock().unwrap();
             if map.len() + missing.len() > self.capacity {
                 map.clear();
             }
-            for ((r, st), p) in missing.iter().zip(steps).zip(preds) {
-                let e = Arc::new(Entry { steps: st, preds: p });
-                map.insert(keys[*r], e);
+            for (&r, e) in missing.iter().zip(filled) {
+                map.insert(keys[r], Arc::new(e));
             }
             self.fills.fetch_add(missing.len() as u64, Ordering::Relaxed);
             for r in 0..requests.len() {
@@ -115,47 +107,16 @@ impl ExactCache {
                 }
             }
         }
-        // 2. Serve the requests the AV does not touch; recompute the others in one batch.
-        let mut dirty = Vec::new();
-        for (r, req) in requests.iter().enumerate() {
-            let e = entries[r].as_ref().expect("filled");
-            if av_changes_inputs(req, e) {
-                dirty.push(r);
-            } else {
-                let cols = history_columns(req);
-                out[r].clear();
-                for &ped in req.pedestrians {
-                    let row = cols.binary_search(&ped).expect("present pedestrian");
-                    let p = e.preds.iter().find(|p| p.row == row).expect("predicted");
-                    out[r].push(crate::env_predictor::forecast(ped, p));
-                }
-            }
-        }
-        self.hits.fetch_add((requests.len() - dirty.len()) as u64, Ordering::Relaxed);
-        self.misses.fetch_add(dirty.len() as u64, Ordering::Relaxed);
-        if !dirty.is_empty() {
-            let groups: Vec<Group> = dirty.iter().map(|&r| request_group(&requests[r])).collect();
-            let mut preds = Vec::new();
-            engine.run(&groups, dropout, &mut preds, None);
-            for ((&r, g), p) in dirty.iter().zip(&groups).zip(&preds) {
-                write_forecasts(&requests[r], g, p, &mut out[r]);
-            }
+        // 2. Run all requests with the AV, reusing the AV-free traces.
+        let groups: Vec<Group> = requests.iter().map(request_group).collect();
+        let records: Vec<&[Option<RowStep>]> = entries.iter().map(|e| e.as_deref().expect("filled").as_slice()).collect();
+        let mut preds = Vec::new();
+        let computed = engine.run_reusing(&groups, &records, dropout, &mut preds) as u64;
+        let predicted: u64 = preds.iter().map(|p| p.len() as u64).sum();
+        self.hits.fetch_add(predicted - computed, Ordering::Relaxed);
+        self.misses.fetch_add(computed, Ordering::Relaxed);
+        for ((req, p), o) in requests.iter().zip(&preds).zip(out.iter_mut()) {
+            write_forecasts(req, p, o);
         }
     }
-}
-
-/// Whether the AV raises any stepped row's vehicle-grid value at any step of the AV-free rollout.
-fn av_changes_inputs(req: &PredictionRequest<'_>, e: &Entry) -> bool {
-    for (s, rows) in e.steps.iter().enumerate() {
-        let a = if s < OBS { req.robot_history[s] } else { req.robot_plan[s - OBS] };
-        let (q, u) = ([a[0], a[1]], [a[2], a[3]]);
-        for (_, cur, g) in rows {
-            if let Some((sec, val)) = grid::contribution([cur[0], cur[1]], [cur[2], cur[3]], q, u, grid::VEH, Inside::Max) {
-                if val > g[sec] {
-                    return true;
-                }
-            }
-        }
-    }
-    false
 }

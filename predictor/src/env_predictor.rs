@@ -97,8 +97,8 @@ impl PcgPredictor {
         let mut preds = Vec::new();
         engine.run(&groups, self.dropout_for_call(), &mut preds, None);
         self.give_back(engine);
-        for ((req, g), (p, o)) in requests.iter().zip(&groups).zip(preds.iter().zip(out.iter_mut())) {
-            write_forecasts(req, g, p, o);
+        for (req, (p, o)) in requests.iter().zip(preds.iter().zip(out.iter_mut())) {
+            write_forecasts(req, p, o);
         }
     }
 }
@@ -178,10 +178,9 @@ pub fn request_group_without_av(req: &PredictionRequest<'_>) -> Group {
 }
 
 /// Converts the group's predictions into one forecast per requested pedestrian.
-pub fn write_forecasts(req: &PredictionRequest<'_>, g: &Group, preds: &[PedPrediction], out: &mut Vec<PedestrianForecast>) {
+pub fn write_forecasts(req: &PredictionRequest<'_>, preds: &[PedPrediction], out: &mut Vec<PedestrianForecast>) {
     out.clear();
     let cols = history_columns(req);
-    debug_assert_eq!(cols.len(), g.n());
     for &ped in req.pedestrians {
         let row = cols.binary_search(&ped).expect("requested pedestrians are present in the current frame");
         let p = preds.iter().find(|p| p.row == row).expect("present pedestrians are predicted");

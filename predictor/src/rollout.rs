@@ -105,23 +105,38 @@ pub struct PedPrediction {
     pub raw: [[f32; OUT]; 6],
 }
 
-/// What the network received and returned at one step for one row (for conformance tests).
+/// A row's inputs and output at one step: what [`Engine::run`] records and
+/// [`Engine::run_reusing`] reuses.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RowStep {
+    /// Position and velocity `[x, y, vx, vy]` of the row at this step's frame (what the grids used).
+    pub cur: [f32; 4],
+    pub d: [f32; 2],
+    pub g_ped: [f32; SECTORS],
+    pub g_veh: [f32; SECTORS],
+    pub out: [f32; OUT],
+}
+
+/// What the network received and returned at one step for one row (conformance tests, cache fills).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepRecord {
     pub group: usize,
     pub row: usize,
     pub step: usize,
-    pub d: [f32; 2],
-    pub g_ped: [f32; SECTORS],
-    pub g_veh: [f32; SECTORS],
-    pub out: [f32; OUT],
-    /// Position and velocity `[x, y, vx, vy]` of the row at this step's frame (what the grids used).
-    pub cur: [f32; 4],
+    pub io: RowStep,
+}
+
+/// Whether row `i` is stepped at step `s`: observed steps step the rows present in their frame,
+/// predicted steps those present in frame 5.
+#[inline]
+fn active_at(g: &Group, s: usize, i: usize) -> bool {
+    g.present[g.at(s.min(OBS - 1), i)]
 }
 
 /// Per-group rollout state.
 #[derive(Debug, Clone, Default)]
 struct GState {
+    /// First row of the group in the engine's `h` / `c`.
     base: usize,
     first: Vec<usize>,
     /// Current position and velocity of each row at the current step's frame.
@@ -129,167 +144,273 @@ struct GState {
     mu_prev: Vec<[f32; 2]>,
     mu4: Vec<[f32; 2]>,
     stepped4: Vec<bool>,
-    /// Predicted absolute position at the next frame.
-    next: Vec<[f32; 2]>,
     active: Vec<usize>,
+    /// Rows run through the LSTM: all of them, or with a record only those whose inputs left it.
+    computed: Vec<bool>,
+    /// Index of each predicted row in the group's prediction list.
+    pred: Vec<usize>,
 }
 
-/// Reusable rollout engine.
+/// One row of an LSTM batch.
+#[derive(Debug, Clone, Copy)]
+struct BatchRow {
+    /// Row in the engine's `h` / `c`.
+    state: usize,
+    d: [f32; 2],
+    g_ped: [f32; SECTORS],
+    g_veh: [f32; SECTORS],
+    masks: Option<[u64; 3]>,
+}
+
+/// A row stepped at the current step: its inputs and output, and whether both come from a record.
+#[derive(Debug, Clone, Copy)]
+struct Stepped {
+    group: usize,
+    row: usize,
+    io: RowStep,
+    reused: bool,
+}
+
+/// The network with the hidden and cell states of all rows of a rollout.
 #[derive(Debug, Clone)]
-pub struct Engine {
-    pub net: FastNet,
+struct Lstm {
+    net: FastNet,
     scratch: Scratch,
     h: Vec<f32>,
     c: Vec<f32>,
     hb: Vec<f32>,
     cb: Vec<f32>,
     ob: Vec<[f32; OUT]>,
-    rows: Vec<(usize, usize)>,
-    inputs: Vec<([f32; 2], [f32; SECTORS], [f32; SECTORS])>,
+}
+
+impl Lstm {
+    /// One LSTM step of `rows`, updating their states; the outputs go to `self.ob[..rows.len()]`.
+    fn step(&mut self, rows: &[BatchRow]) {
+        let m = rows.len();
+        self.scratch.x.resize(m * K, 0.0);
+        self.cb.resize(m * HID, 0.0);
+        self.hb.resize(m * HID, 0.0);
+        self.ob.resize(m, [0.0; OUT]);
+        for (r, b) in rows.iter().enumerate() {
+            let xr = &mut self.scratch.x[r * K..(r + 1) * K];
+            self.net.embed(b.d, &b.g_ped, &b.g_veh, b.masks, &mut xr[..3 * EMB]);
+            let st = b.state * HID..(b.state + 1) * HID;
+            xr[3 * EMB..].copy_from_slice(&self.h[st.clone()]);
+            self.cb[r * HID..(r + 1) * HID].copy_from_slice(&self.c[st]);
+        }
+        self.net.step(m, &mut self.scratch, &mut self.cb, &mut self.hb, &mut self.ob);
+        for (r, b) in rows.iter().enumerate() {
+            let st = b.state * HID..(b.state + 1) * HID;
+            self.h[st.clone()].copy_from_slice(&self.hb[r * HID..(r + 1) * HID]);
+            self.c[st].copy_from_slice(&self.cb[r * HID..(r + 1) * HID]);
+        }
+    }
+}
+
+/// Reusable rollout engine.
+#[derive(Debug, Clone)]
+pub struct Engine {
+    lstm: Lstm,
+    stepped: Vec<Stepped>,
+    batch: Vec<BatchRow>,
+    /// Rows that left their record at the current step: `(group, row)`.
+    fresh: Vec<(usize, usize)>,
     neigh: Vec<[f32; 4]>,
 }
 
 impl Engine {
     pub fn new(net: FastNet) -> Engine {
         Engine {
-            net,
-            scratch: Scratch::default(),
-            h: Vec::new(),
-            c: Vec::new(),
-            hb: Vec::new(),
-            cb: Vec::new(),
-            ob: Vec::new(),
-            rows: Vec::new(),
-            inputs: Vec::new(),
+            lstm: Lstm { net, scratch: Scratch::default(), h: Vec::new(), c: Vec::new(), hb: Vec::new(), cb: Vec::new(), ob: Vec::new() },
+            stepped: Vec::new(),
+            batch: Vec::new(),
+            fresh: Vec::new(),
             neigh: Vec::new(),
         }
     }
 
     /// Runs the rollout for all `groups`; `out[g]` gets one prediction per row present in frame 5,
     /// in row order. `trace`, if given, receives every step's inputs and outputs.
-    pub fn run(&mut self, groups: &[Group], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>, mut trace: Option<&mut Vec<StepRecord>>) {
+    pub fn run(&mut self, groups: &[Group], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>, trace: Option<&mut Vec<StepRecord>>) {
+        self.rollout(groups, None, dropout, out, trace);
+    }
+
+    /// [`Engine::run`] reusing recorded rollouts: `records[g][step * n + row]` is the trace of
+    /// group `g` *without the last vehicle of every step* (the AV), `None` where a row is not
+    /// stepped. A row's step is reused as long
+    /// as its inputs equal the record's: its state and dropout masks are then those of the record
+    /// too, and the fast path computes a row the same whatever it is batched with, so the result
+    /// is bit for bit that of [`Engine::run`]. The pedestrian grid can only differ once some
+    /// neighbour has moved off its recorded state, and the vehicle grid (a max-pool, so order
+    /// does not matter) only by the last vehicle. A row whose inputs differ replays its recorded
+    /// steps to rebuild its LSTM state, then is computed from there on. Not for dropout `on`.
+    /// Returns the number of predicted rows that were computed.
+    pub fn run_reusing(&mut self, groups: &[Group], records: &[&[Option<RowStep>]], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>) -> usize {
+        assert!(!matches!(dropout, Dropout::On { .. }), "fresh dropout masks cannot be reused");
+        assert_eq!(groups.len(), records.len());
+        self.rollout(groups, Some(records), dropout, out, None)
+    }
+
+    fn rollout(
+        &mut self,
+        groups: &[Group],
+        records: Option<&[&[Option<RowStep>]]>,
+        dropout: Dropout,
+        out: &mut Vec<Vec<PedPrediction>>,
+        mut trace: Option<&mut Vec<StepRecord>>,
+    ) -> usize {
         let total: usize = groups.iter().map(|g| g.n()).sum();
-        self.h.clear();
-        self.h.resize(total * HID, 0.0);
-        self.c.clear();
-        self.c.resize(total * HID, 0.0);
+        self.lstm.h.clear();
+        self.lstm.h.resize(total * HID, 0.0);
+        self.lstm.c.clear();
+        self.lstm.c.resize(total * HID, 0.0);
         let mut rng = match dropout {
             Dropout::On { seed } => Some(<rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed)),
             _ => None,
+        };
+        let mut masks = |g: &Group, i: usize, s: usize| match dropout {
+            Dropout::Off => None,
+            Dropout::On { .. } => {
+                let rng = rng.as_mut().unwrap();
+                Some([rng.next_u64(), rng.next_u64(), rng.next_u64()])
+            }
+            Dropout::Seeded { seed } => Some([0, 1, 2].map(|l| seeded_mask(seed, g.key, g.ids[i], s, l))),
         };
         let mut st: Vec<GState> = Vec::with_capacity(groups.len());
         let mut base = 0;
         out.clear();
         for g in groups {
             let n = g.n();
-            let first = (0..n).map(|i| (0..OBS).find(|&f| g.present[g.at(f, i)]).unwrap_or(OBS)).collect();
+            let predicted: Vec<usize> = (0..n).filter(|&i| g.present[g.at(OBS - 1, i)]).collect();
+            let mut pred = vec![usize::MAX; n];
+            for (k, &i) in predicted.iter().enumerate() {
+                pred[i] = k;
+            }
             st.push(GState {
                 base,
-                first,
+                first: (0..n).map(|i| (0..OBS).find(|&f| g.present[g.at(f, i)]).unwrap_or(OBS)).collect(),
                 cur: vec![[0.0; 4]; n],
                 mu_prev: vec![[0.0; 2]; n],
                 mu4: vec![[0.0; 2]; n],
                 stepped4: vec![false; n],
-                next: vec![[0.0; 2]; n],
                 active: Vec::with_capacity(n),
+                computed: vec![records.is_none(); n],
+                pred,
             });
             base += n;
-            let preds = (0..n)
-                .filter(|&i| g.present[g.at(OBS - 1, i)])
-                .map(|row| PedPrediction { row, mu: [[0.0; 2]; 6], disp: [[0.0; 2]; 6], sigma: [[0.0; 2]; 6], rho: [0.0; 6], raw: [[0.0; OUT]; 6] })
-                .collect();
-            out.push(preds);
+            out.push(
+                predicted
+                    .into_iter()
+                    .map(|row| PedPrediction { row, mu: [[0.0; 2]; 6], disp: [[0.0; 2]; 6], sigma: [[0.0; 2]; 6], rho: [0.0; 6], raw: [[0.0; OUT]; 6] })
+                    .collect(),
+            );
         }
 
         for s in 0..STEPS {
-            self.rows.clear();
-            self.inputs.clear();
+            self.stepped.clear();
+            self.fresh.clear();
             for (gi, g) in groups.iter().enumerate() {
                 let gs = &mut st[gi];
                 let n = g.n();
+                let rec = records.map(|r| r[gi]);
                 gs.active.clear();
-                if s < OBS {
-                    for i in 0..n {
-                        if g.present[g.at(s, i)] {
-                            gs.active.push(i);
-                            let p = g.pos[g.at(s, i)];
-                            let v = g.vel[g.at(s, i)];
+                for i in 0..n {
+                    if active_at(g, s, i) {
+                        gs.active.push(i);
+                        if s < OBS {
+                            let (p, v) = (g.pos[g.at(s, i)], g.vel[g.at(s, i)]);
                             gs.cur[i] = [p[0], p[1], v[0], v[1]];
-                        }
-                    }
-                } else {
-                    for i in 0..n {
-                        if g.present[g.at(OBS - 1, i)] {
-                            gs.active.push(i);
                         }
                     }
                 }
                 let inside = g.inside.unwrap_or(Inside::Skip);
                 self.neigh.clear();
                 self.neigh.extend(gs.active.iter().map(|&i| gs.cur[i]));
+                // Only the predicted rows go through the network: the outputs of the others feed
+                // nothing (they count only as neighbours, at their observed positions).
+                let predicted = |i: usize| gs.pred[i] != usize::MAX;
+                let recorded = |r: &[Option<RowStep>], i: usize| r[s * n + i].expect("stepped rows are recorded");
+                let moved = rec.is_some_and(|r| gs.active.iter().any(|&i| predicted(i) && gs.cur[i] != recorded(r, i).cur));
                 let vehicles = &g.vehicles[s];
                 for (a, &i) in gs.active.iter().enumerate() {
-                    let d = if s < OBS {
-                        if gs.first[i] == s {
-                            [0.0, 0.0]
-                        } else {
-                            // Plain frame difference; an absent previous frame reads as zeros (§7).
-                            let p = g.pos[g.at(s, i)];
-                            let q = if g.present[g.at(s - 1, i)] { g.pos[g.at(s - 1, i)] } else { [0.0, 0.0] };
-                            [p[0] - q[0], p[1] - q[1]]
-                        }
-                    } else {
-                        gs.mu_prev[i]
-                    };
+                    if !predicted(i) {
+                        continue;
+                    }
                     let me = gs.cur[i];
                     let (p, v) = ([me[0], me[1]], [me[2], me[3]]);
-                    let g_ped = grid::grid(p, v, &self.neigh, Some(a), grid::PED, inside);
-                    let g_veh = grid::grid(p, v, vehicles, None, grid::VEH, inside);
-                    self.rows.push((gi, i));
-                    self.inputs.push((d, g_ped, g_veh));
+                    let io = match rec {
+                        Some(r) if !gs.computed[i] => {
+                            let r = recorded(r, i);
+                            let mut io = r;
+                            if moved {
+                                io.g_ped = grid::grid(p, v, &self.neigh, Some(a), grid::PED, inside);
+                            }
+                            if let Some(av) = vehicles.last() {
+                                grid::pool(&mut io.g_veh, p, v, [av[0], av[1]], [av[2], av[3]], grid::VEH, inside);
+                            }
+                            if io.g_ped == r.g_ped && io.g_veh == r.g_veh {
+                                self.stepped.push(Stepped { group: gi, row: i, io, reused: true });
+                                continue;
+                            }
+                            gs.computed[i] = true;
+                            self.fresh.push((gi, i));
+                            io
+                        }
+                        _ => {
+                            let d = if s < OBS {
+                                if gs.first[i] == s {
+                                    [0.0, 0.0]
+                                } else {
+                                    // Plain frame difference; an absent previous frame reads as zeros (§7).
+                                    let p = g.pos[g.at(s, i)];
+                                    let q = if g.present[g.at(s - 1, i)] { g.pos[g.at(s - 1, i)] } else { [0.0, 0.0] };
+                                    [p[0] - q[0], p[1] - q[1]]
+                                }
+                            } else {
+                                gs.mu_prev[i]
+                            };
+                            let g_ped = grid::grid(p, v, &self.neigh, Some(a), grid::PED, inside);
+                            let g_veh = grid::grid(p, v, vehicles, None, grid::VEH, inside);
+                            RowStep { cur: me, d, g_ped, g_veh, out: [0.0; OUT] }
+                        }
+                    };
+                    self.stepped.push(Stepped { group: gi, row: i, io, reused: false });
                 }
             }
-            let m = self.rows.len();
-            if m == 0 {
-                continue;
-            }
-            // Assemble the batch.
-            let n_pad = m.div_ceil(crate::fast::MR) * crate::fast::MR;
-            self.scratch.x.resize(n_pad * K, 0.0);
-            self.cb.resize(m * HID, 0.0);
-            self.hb.resize(m * HID, 0.0);
-            self.ob.resize(m, [0.0; OUT]);
-            for (r, &(gi, i)) in self.rows.iter().enumerate() {
-                let (d, gp, gv) = &self.inputs[r];
-                let masks = match dropout {
-                    Dropout::Off => None,
-                    Dropout::On { .. } => {
-                        let rng = rng.as_mut().unwrap();
-                        Some([rng.next_u64(), rng.next_u64(), rng.next_u64()])
+            // Rows that left their record rebuild their LSTM state from the recorded steps.
+            for t in 0..s {
+                self.batch.clear();
+                for &(gi, i) in &self.fresh {
+                    let g = &groups[gi];
+                    if active_at(g, t, i) {
+                        let r = records.expect("fresh rows have records")[gi][t * g.n() + i].expect("stepped rows are recorded");
+                        self.batch.push(BatchRow { state: st[gi].base + i, d: r.d, g_ped: r.g_ped, g_veh: r.g_veh, masks: masks(g, i, t) });
                     }
-                    Dropout::Seeded { seed } => {
-                        let id = groups[gi].ids[i];
-                        Some([0, 1, 2].map(|l| seeded_mask(seed, groups[gi].key, id, s, l)))
-                    }
-                };
-                let xr = &mut self.scratch.x[r * K..(r + 1) * K];
-                self.net.embed(*d, gp, gv, masks, &mut xr[..3 * EMB]);
-                let row = st[gi].base + i;
-                xr[3 * EMB..].copy_from_slice(&self.h[row * HID..(row + 1) * HID]);
-                self.cb[r * HID..(r + 1) * HID].copy_from_slice(&self.c[row * HID..(row + 1) * HID]);
+                }
+                if !self.batch.is_empty() {
+                    self.lstm.step(&self.batch);
+                }
             }
-            self.net.step(m, &mut self.scratch, &mut self.cb, &mut self.hb, &mut self.ob);
-            // Scatter and advance the rollout.
-            for (r, &(gi, i)) in self.rows.iter().enumerate() {
+            self.batch.clear();
+            for x in self.stepped.iter().filter(|x| !x.reused) {
+                let io = &x.io;
+                let m = masks(&groups[x.group], x.row, s);
+                self.batch.push(BatchRow { state: st[x.group].base + x.row, d: io.d, g_ped: io.g_ped, g_veh: io.g_veh, masks: m });
+            }
+            if !self.batch.is_empty() {
+                self.lstm.step(&self.batch);
+            }
+            let mut outputs = self.lstm.ob.iter();
+            // Advance the rollout.
+            for x in self.stepped.iter_mut() {
+                if !x.reused {
+                    x.io.out = *outputs.next().expect("one output per computed row");
+                }
+                let (gi, i, o) = (x.group, x.row, x.io.out);
                 let gs = &mut st[gi];
-                let row = gs.base + i;
-                self.h[row * HID..(row + 1) * HID].copy_from_slice(&self.hb[r * HID..(r + 1) * HID]);
-                self.c[row * HID..(row + 1) * HID].copy_from_slice(&self.cb[r * HID..(r + 1) * HID]);
-                let o = self.ob[r];
                 let mu = [o[0], o[1]];
                 if let Some(t) = trace.as_deref_mut() {
-                    let (d, gp, gv) = self.inputs[r];
-                    t.push(StepRecord { group: gi, row: i, step: s, d, g_ped: gp, g_veh: gv, out: o, cur: gs.cur[i] });
+                    t.push(StepRecord { group: gi, row: i, step: s, io: x.io });
                 }
                 let g = &groups[gi];
                 if s == OBS - 2 {
@@ -313,11 +434,10 @@ impl Engine {
                         (p, p)
                     };
                     let next = [mu[0] + prev[0], mu[1] + prev[1]];
-                    gs.next[i] = next;
                     let vel = [(next[0] - prev_for_vel[0]) / DT, (next[1] - prev_for_vel[1]) / DT];
                     // This becomes the state of frame s + 1 for the next step's grids.
                     gs.cur[i] = [next[0], next[1], vel[0], vel[1]];
-                    let pred = out[gi].iter_mut().find(|p| p.row == i).expect("predicted rows are present in frame 5");
+                    let pred = &mut out[gi][gs.pred[i]];
                     pred.mu[k] = next;
                     pred.disp[k] = mu;
                     pred.sigma[k] = [o[2].exp(), o[3].exp()];
@@ -327,6 +447,7 @@ impl Engine {
                 gs.mu_prev[i] = mu;
             }
         }
+        st.iter().zip(out.iter()).map(|(gs, preds)| preds.iter().filter(|p| gs.computed[p.row]).count()).sum()
     }
 }
 
@@ -365,7 +486,7 @@ pub fn run_recorded_masked(
     let mut o = vec![[0.0f32; OUT]; n];
     let mut all = Vec::new();
     for (s, st) in steps.iter().enumerate() {
-        scratch.x.resize(n.div_ceil(crate::fast::MR) * crate::fast::MR * K, 0.0);
+        scratch.x.resize(n * K, 0.0);
         for (r, (d, gp, gv)) in st.iter().enumerate() {
             let xr = &mut scratch.x[r * K..(r + 1) * K];
             net.embed(*d, gp, gv, masks.map(|m| m(s, r)), &mut xr[..3 * EMB]);

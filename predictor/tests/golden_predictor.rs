@@ -172,9 +172,9 @@ fn closed_loop_from_raw_positions() {
         let d = vec2(&st["disp_in"][r.row]);
         let gp = vec8(&st["ped_feat"][r.row]);
         let gv = vec8(&st["veh_feat"][r.row]);
-        worst_in = worst_in.max((d[0] - r.d[0]).abs()).max((d[1] - r.d[1]).abs());
+        worst_in = worst_in.max((d[0] - r.io.d[0]).abs()).max((d[1] - r.io.d[1]).abs());
         for k in 0..8 {
-            worst_in = worst_in.max((gp[k] - r.g_ped[k]).abs()).max((gv[k] - r.g_veh[k]).abs());
+            worst_in = worst_in.max((gp[k] - r.io.g_ped[k]).abs()).max((gv[k] - r.io.g_veh[k]).abs());
         }
     }
     assert!(worst_in < 1e-3, "worst per-step input deviation {worst_in}");

@@ -61,6 +61,14 @@ pub fn tensor(t: &Option<Tensor>, name: &'static str, want: &[usize]) -> Result<
     t.to_f32(name)
 }
 
+/// A fresh process incarnation id, what tells a restarted actor or learner from its earlier
+/// self: the wall clock in nanoseconds, so that a later start has a larger id (the replay store
+/// keeps the largest incarnation of each actor id).
+pub fn new_incarnation() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    t.as_nanos() as u64
+}
+
 pub fn sha256(bytes: &[u8]) -> Vec<u8> {
     Sha256::digest(bytes).to_vec()
 }
@@ -104,14 +112,18 @@ pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<Weigh
             total_bytes: blob.len() as u64,
             sha256: digest.clone().into(),
             data: p.to_vec().into(),
+            learner_incarnation: 0,
         })
         .collect()
 }
 
 /// Reassembles weight chunks as they arrive (any order, duplicates ignored) and verifies the
-/// sha256; chunks of an older version than the one being assembled are dropped.
+/// sha256; chunks of an older version than the one being assembled are dropped, unless they come
+/// from a new learner incarnation (a restarted learner), which starts the ordering afresh.
 #[derive(Debug, Default)]
 pub struct WeightsAssembler {
+    /// The learner incarnation of the chunks being assembled and completed.
+    learner: u64,
     /// The version being assembled.
     version: Option<u64>,
     /// The newest version completed: its late duplicates and anything older are dropped.
@@ -135,6 +147,9 @@ impl WeightsAssembler {
                 "chunk {}/{} of {} bytes is malformed or over the {} byte limit",
                 c.index, c.count, c.total_bytes, self.max_bytes
             )));
+        }
+        if c.learner_incarnation != self.learner {
+            *self = WeightsAssembler { learner: c.learner_incarnation, max_bytes: self.max_bytes, ..Default::default() };
         }
         if self.completed.is_some_and(|done| c.version <= done) {
             return Ok(None);
@@ -164,6 +179,11 @@ impl WeightsAssembler {
         }
         self.completed = Some(version);
         Ok(Some((version, blob)))
+    }
+
+    /// The learner incarnation of the chunks last pushed (and of the version `push` returned).
+    pub fn learner(&self) -> u64 {
+        self.learner
     }
 }
 
@@ -216,6 +236,23 @@ mod tests {
         let mut big = split_weights(7, &blob, 4096).remove(0);
         big.total_bytes = 1 << 40;
         assert!(a.push(big).is_err());
+    }
+
+    #[test]
+    fn a_restarted_learner_starts_the_version_order_afresh() {
+        let blob = vec![7u8; 100];
+        let mut a = WeightsAssembler::new(1 << 20);
+        let from = |learner: u64, version: u64| {
+            let mut c = split_weights(version, &blob, 1 << 20).remove(0);
+            c.learner_incarnation = learner;
+            c
+        };
+        assert_eq!(a.push(from(1, 9)).unwrap(), Some((9, blob.clone())));
+        assert_eq!(a.push(from(1, 5)).unwrap(), None, "older version of the same learner");
+        // The learner was killed and resumed from its version-5 checkpoint.
+        assert_eq!(a.push(from(2, 5)).unwrap(), Some((5, blob.clone())));
+        assert_eq!(a.learner(), 2);
+        assert_eq!(a.push(from(2, 5)).unwrap(), None);
     }
 
     #[test]

@@ -57,6 +57,16 @@ pub struct Rollout {
     pub next_values: Vec<f32>,
     pub hidden: Vec<f32>,
     pub episodes: Vec<EpisodeStats>,
+    /// The observation after the last step, when the actor sent it (async mode needs it).
+    pub bootstrap: Option<BootstrapObs>,
+}
+
+/// x_T of every env of a chunk: `robot [B, 9]`, `spatial [B, slots, D]`, `visible [B]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BootstrapObs {
+    pub robot: Vec<f32>,
+    pub spatial: Vec<f32>,
+    pub visible: Vec<f32>,
 }
 
 /// Why a chunk was refused.
@@ -223,6 +233,14 @@ impl ReplayStore {
             }
         };
         let d = self.cfg.spatial_width;
+        let bootstrap = match (&c.bootstrap_robot, &c.bootstrap_spatial, &c.bootstrap_visible) {
+            (None, None, None) => None,
+            (robot, spatial, visible) => Some(BootstrapObs {
+                robot: tensor(robot, "bootstrap_robot", &[b, 9])?,
+                spatial: tensor(spatial, "bootstrap_spatial", &[b, slots, d])?,
+                visible: tensor(visible, "bootstrap_visible", &[b])?,
+            }),
+        };
         let r = Rollout {
             robot: tensor(&c.robot, "robot", &[t, b, 9])?,
             spatial: tensor(&c.spatial, "spatial", &[t, b, slots, d])?,
@@ -243,8 +261,11 @@ impl ReplayStore {
             envs: b,
             slots,
             episodes: c.episodes,
+            bootstrap,
         };
-        let fields: [(&'static str, &[f32]); 11] = [
+        let none: &[f32] = &[];
+        let boot = |f: fn(&BootstrapObs) -> &[f32]| r.bootstrap.as_ref().map_or(none, f);
+        let fields: [(&'static str, &[f32]); 14] = [
             ("robot", &r.robot),
             ("spatial", &r.spatial),
             ("visible", &r.visible),
@@ -256,13 +277,16 @@ impl ReplayStore {
             ("timeouts", &r.timeouts),
             ("next_values", &r.next_values),
             ("hidden", &r.hidden),
+            ("bootstrap_robot", boot(|o| &o.robot)),
+            ("bootstrap_spatial", boot(|o| &o.spatial)),
+            ("bootstrap_visible", boot(|o| &o.visible)),
         ];
         for (name, v) in fields {
             if v.iter().any(|x| !x.is_finite()) {
                 return Err(Reject::NonFinite(name));
             }
         }
-        if r.visible.iter().any(|&n| n < 1.0 || n > slots as f32 || n.fract() != 0.0) {
+        if r.visible.iter().chain(boot(|o| &o.visible)).any(|&n| n < 1.0 || n > slots as f32 || n.fract() != 0.0) {
             return Err(Reject::Malformed(format!("visible counts must be integers in 1..={slots}")));
         }
         if r.masks.iter().chain(&r.timeouts).any(|&m| m != 0.0 && m != 1.0) {

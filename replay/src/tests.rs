@@ -33,6 +33,9 @@ fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -
         hidden: Some(f(&[b, H], 0.0)),
         episodes: vec![],
         hmac: Default::default(),
+        bootstrap_robot: Some(f(&[b, 9], 0.5)),
+        bootstrap_spatial: Some(f(&[b, s, D], 1.0)),
+        bootstrap_visible: Some(f(&[b], 1.0)),
     }
 }
 
@@ -51,7 +54,12 @@ fn a_good_chunk_is_admitted_decoded_and_batched() {
     assert_eq!(batch.len(), 2);
     assert_eq!(batch[0].slots, 2);
     assert_eq!(batch[1].spatial.len(), T * 3 * 2 * D);
-    assert_eq!(s.stats().accepted_env_steps, (T * 5) as u64);
+    assert_eq!(batch[1].bootstrap.as_ref().map(|o| o.spatial.len()), Some(3 * 2 * D));
+    let mut without = chunk("c", 1, 0, 0, 1);
+    (without.bootstrap_robot, without.bootstrap_spatial, without.bootstrap_visible) = (None, None, None);
+    admit(&mut s, &without).unwrap();
+    assert_eq!(s.take_batch(1).unwrap()[0].bootstrap, None, "x_T is optional");
+    assert_eq!(s.stats().accepted_env_steps, (T * 6) as u64);
     assert!(s.is_empty());
 }
 
@@ -82,6 +90,18 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
     let mut c = good.clone();
     c.hidden = None;
     cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.bootstrap_spatial = None;
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.bootstrap_robot = Some(Tensor::from_f32(&[3, 9], &[0.0; 27]));
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.bootstrap_visible = Some(Tensor::from_f32(&[2], &[1.0, 7.0]));
+    cases.push((c, "malformed"));
+    let mut c = good.clone();
+    c.bootstrap_robot = Some(Tensor::from_f32(&[2, 9], &[f32::INFINITY; 18]));
+    cases.push((c, "non_finite"));
     cases.push((chunk("a", 1, 0, 1, 2), "stale"));
     cases.push((chunk("a", 1, 0, 3, 2), "future_version"));
     for (c, kind) in &cases {
@@ -95,7 +115,8 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
     let e = ReplayStore::new(small).admit_bytes("x", &good.encode_to_vec()).unwrap_err();
     assert_eq!(e.kind(), "oversized");
     assert!(s.is_empty(), "nothing bad was stored");
-    assert_eq!(s.stats().rejected["malformed"], 7);
+    assert_eq!(s.stats().rejected["malformed"], 10);
+    assert_eq!(s.stats().rejected["non_finite"], 2);
     assert_eq!(s.stats().rejected["stale"], 1);
     admit(&mut s, &good).unwrap();
 }

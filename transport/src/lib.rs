@@ -6,6 +6,7 @@
 //! loopback with multicast scouting off (no daemon); scaled out, peers connect to zenoh routers.
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -25,7 +26,8 @@ pub const MAX_WEIGHTS_BYTES: u64 = 256 << 20;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohConfig {
-    /// `peer` (local runs) or `client` (behind a router).
+    /// `peer` (local runs, or beside a router), `client` (behind a router: every message goes
+    /// through it) or `router` (`crowdnav router`).
     pub mode: String,
     /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
     pub listen: Vec<String>,
@@ -33,11 +35,15 @@ pub struct ZenohConfig {
     pub connect: Vec<String>,
     /// Multicast scouting finds peers on the LAN; off by default (explicit endpoints only).
     pub multicast_scouting: bool,
+    /// A zenoh configuration file (JSON5, as `zenohd -c` reads it) the session starts from, for
+    /// what these fields do not cover: TLS certificates, access control, buffer sizes. The fields
+    /// above override its mode and multicast scouting, and its endpoints when they list any.
+    pub config_file: Option<PathBuf>,
 }
 
 impl Default for ZenohConfig {
     fn default() -> Self {
-        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false }
+        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None }
     }
 }
 
@@ -51,23 +57,45 @@ impl ZenohConfig {
         for e in self.listen.iter().chain(&self.connect) {
             e.parse::<zenoh::config::EndPoint>()
                 .map_err(|err| anyhow::anyhow!("config field `zenoh.listen/connect`: bad endpoint `{e}`: {err}"))?;
+            // Without the link compiled in, zenoh would only say the protocol is unsupported.
+            anyhow::ensure!(
+                cfg!(feature = "tls") || !e.starts_with("tls/"),
+                "config field `zenoh.listen/connect`: `{e}` needs TLS; build with `cargo build --release --features tls`"
+            );
         }
         Ok(())
     }
 
     fn to_zenoh(&self) -> anyhow::Result<zenoh::Config> {
         self.validate()?;
-        let mut c = zenoh::Config::default();
+        let mut c = match &self.config_file {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| anyhow::anyhow!("config field `zenoh.config_file`: {}: {e}", path.display()))?,
+            None => zenoh::Config::default(),
+        };
         let set = |c: &mut zenoh::Config, key: &str, value: String| {
             c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
         };
         set(&mut c, "mode", serde_json::to_string(&self.mode)?)?;
-        set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
-        set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        // Empty lists replace zenoh's defaults (a peer would listen on every interface) unless a
+        // config file supplies the endpoints.
+        if !self.listen.is_empty() || self.config_file.is_none() {
+            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        }
+        if !self.connect.is_empty() || self.config_file.is_none() {
+            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        }
         set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
-        // Keep retrying the connect endpoints forever: actors may start before the learner.
+        // Keep retrying the connect endpoints forever: actors may start before the learner, and
+        // everyone may start before the router. The same endpoints are redialled (with
+        // `connect/retry` backoff, 1 s doubling to 4 s) whenever an established session drops,
+        // which is how clients and peers rejoin a restarted router.
         set(&mut c, "connect/timeout_ms", "-1".into())?;
         set(&mut c, "connect/exit_on_failure", "false".into())?;
+        if self.mode == "router" {
+            // `Router::sessions` reads the router's own admin space (`@/<zid>/router`).
+            set(&mut c, "adminspace/enabled", "true".into())?;
+        }
         Ok(c)
     }
 }
@@ -76,6 +104,74 @@ impl ZenohConfig {
 pub async fn open(cfg: &ZenohConfig) -> anyhow::Result<zenoh::Session> {
     let c = cfg.to_zenoh()?;
     zenoh::open(c).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session ({cfg:?}): {e}"))
+}
+
+/// A zenoh router (`crowdnav router`): the rendezvous of a multi-machine run. Learner and actors
+/// connect to it as clients or peers, and it forwards rollouts, weights and commands between them.
+pub struct Router {
+    session: zenoh::Session,
+}
+
+/// What a router reports about itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RouterStatus {
+    /// Where it accepts connections, e.g. `tcp/10.77.0.1:7447`.
+    pub locators: Vec<String>,
+    pub sessions: Vec<RemoteSession>,
+}
+
+/// One session a router holds with a client, a peer or another router.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct RemoteSession {
+    pub zid: String,
+    /// `client`, `peer` or `router`.
+    pub whatami: String,
+    /// The far ends of its links, e.g. `tcp/10.77.0.2:51234`.
+    pub remote: Vec<String>,
+}
+
+impl Router {
+    /// Opens the router session (blocking: zenoh runs it on its own threads, so no async runtime
+    /// is needed). `cfg.mode` must be `router`.
+    pub fn open(cfg: &ZenohConfig) -> anyhow::Result<Router> {
+        anyhow::ensure!(cfg.mode == "router", "a router needs `zenoh.mode = \"router\"`, not `{}`", cfg.mode);
+        let session = zenoh::open(cfg.to_zenoh()?).wait().map_err(|e| anyhow::anyhow!("cannot open the zenoh router ({cfg:?}): {e}"))?;
+        Ok(Router { session })
+    }
+
+    pub fn zid(&self) -> String {
+        self.session.zid().to_string()
+    }
+
+    /// Locators and sessions, read from the router's own admin space (`@/<zid>/router`): zenoh's
+    /// stable API lists the peers and routers it is connected to, but not its clients.
+    pub fn status(&self) -> anyhow::Result<RouterStatus> {
+        let key = format!("@/{}/router", self.zid());
+        let replies = self.session.get(&key).timeout(Duration::from_secs(2)).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+        let reply = replies.recv().map_err(|e| anyhow::anyhow!("no answer from {key}: {e}"))?;
+        let sample = reply.result().map_err(|e| anyhow::anyhow!("{key} answered with an error: {e:?}"))?;
+        let json: serde_json::Value =
+            serde_json::from_slice(&sample.payload().to_bytes()).with_context(|| format!("{key} is not JSON"))?;
+        let strings = |v: &serde_json::Value| -> Vec<String> {
+            v.as_array().into_iter().flatten().filter_map(|s| s.as_str().map(str::to_string)).collect()
+        };
+        let mut sessions: Vec<RemoteSession> = json["sessions"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|s| RemoteSession {
+                zid: s["peer"].as_str().unwrap_or("unknown").to_string(),
+                whatami: s["whatami"].as_str().unwrap_or("unknown").to_string(),
+                remote: s["links"].as_array().into_iter().flatten().filter_map(|l| l["dst"].as_str().map(str::to_string)).collect(),
+            })
+            .collect();
+        sessions.sort();
+        Ok(RouterStatus { locators: strings(&json["locators"]), sessions })
+    }
+
+    pub fn close(self) -> anyhow::Result<()> {
+        self.session.close().wait().map_err(|e| anyhow::anyhow!("close the zenoh router: {e}"))
+    }
 }
 
 /// The key expressions of one training run.
@@ -153,6 +249,8 @@ pub async fn send_stop(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<
 /// The learner's side of weight distribution: broadcasts each new version and answers
 /// `weights/latest` queries with the newest one.
 pub struct WeightsBroadcaster {
+    /// This learner process's incarnation, stamped on every chunk.
+    incarnation: u64,
     publisher: zenoh::pubsub::Publisher<'static>,
     latest: Arc<Mutex<Vec<Vec<u8>>>>,
     _queryable: zenoh::query::Queryable<()>,
@@ -181,12 +279,15 @@ impl WeightsBroadcaster {
             })
             .await
             .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
-        Ok(WeightsBroadcaster { publisher, latest, _queryable: queryable })
+        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), publisher, latest, _queryable: queryable })
     }
 
     /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
     pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<()> {
-        let chunks: Vec<Vec<u8>> = split_weights(version, blob, WEIGHT_CHUNK_BYTES).iter().map(|c| c.encode_to_vec()).collect();
+        let chunks: Vec<Vec<u8>> = split_weights(version, blob, WEIGHT_CHUNK_BYTES)
+            .into_iter()
+            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c }.encode_to_vec())
+            .collect();
         *self.latest.lock().expect("weights lock") = chunks.clone();
         for c in chunks {
             self.publisher.put(c).await.map_err(|e| anyhow::anyhow!("publish weights v{version}: {e}"))?;
@@ -195,15 +296,25 @@ impl WeightsBroadcaster {
     }
 }
 
-/// The newest complete weights an actor has received.
-pub type LatestWeights = tokio::sync::watch::Receiver<Option<(u64, Arc<Vec<u8>>)>>;
+/// A complete, verified weights version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Weights {
+    /// The incarnation of the learner that published it.
+    pub learner: u64,
+    pub version: u64,
+    pub blob: Arc<Vec<u8>>,
+}
+
+/// The newest complete weights an actor has received: a higher version of the same learner, or
+/// whatever a new learner incarnation (a resumed learner) publishes.
+pub type LatestWeights = tokio::sync::watch::Receiver<Option<Weights>>;
 
 /// The actor's side: a subscriber that reassembles broadcast versions in the background, so the
 /// env-stepping thread only ever swaps in a finished, verified blob.
 pub struct WeightsListener {
     _subscriber: zenoh::pubsub::Subscriber<()>,
     rx: LatestWeights,
-    tx: Arc<tokio::sync::watch::Sender<Option<(u64, Arc<Vec<u8>>)>>>,
+    tx: Arc<tokio::sync::watch::Sender<Option<Weights>>>,
 }
 
 impl WeightsListener {
@@ -231,46 +342,59 @@ impl WeightsListener {
         self.rx.clone()
     }
 
-    /// Asks the learner for its newest weights (late joiners), retrying until `deadline`.
+    /// Asks the learner for its newest weights (late joiners), retrying with capped back-off
+    /// until `deadline`; returns the version it holds then.
     pub async fn fetch_latest(&self, session: &zenoh::Session, keys: &Keys, deadline: Duration) -> anyhow::Result<u64> {
         let start = tokio::time::Instant::now();
         let mut backoff = Duration::from_millis(100);
         loop {
-            if let Some((v, _)) = self.rx.borrow().as_ref() {
-                return Ok(*v);
+            if let Some(w) = self.rx.borrow().as_ref() {
+                return Ok(w.version);
             }
-            let replies = session
-                .get(keys.latest_weights())
-                .consolidation(ConsolidationMode::None)
-                .timeout(Duration::from_secs(5))
-                .await
-                .map_err(|e| anyhow::anyhow!("query weights/latest: {e}"))?;
-            let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
-            while let Ok(reply) = replies.recv_async().await {
-                if let Ok(sample) = reply.result() {
-                    if let Ok(c) = WeightsChunk::decode(sample.payload().to_bytes().as_ref()) {
-                        offer(&self.tx, &assembler, c);
-                    }
-                }
-            }
-            if let Some((v, _)) = self.rx.borrow().as_ref() {
-                return Ok(*v);
+            self.query_latest(session, keys).await?;
+            if let Some(w) = self.rx.borrow().as_ref() {
+                return Ok(w.version);
             }
             anyhow::ensure!(start.elapsed() < deadline, "no weights from the learner within {deadline:?} ({})", keys.latest_weights());
             tokio::time::sleep(backoff).await;
             backoff = (backoff * 2).min(Duration::from_secs(2));
         }
     }
+
+    /// One `weights/latest` query; what it brings is offered like a broadcast. Actors waiting
+    /// in sync mode call it now and then, so a broadcast missed while the link was down (a
+    /// restarted learner or router) cannot stall them.
+    pub async fn query_latest(&self, session: &zenoh::Session, keys: &Keys) -> anyhow::Result<()> {
+        let replies = session
+            .get(keys.latest_weights())
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(5))
+            .await
+            .map_err(|e| anyhow::anyhow!("query weights/latest: {e}"))?;
+        let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                if let Ok(c) = WeightsChunk::decode(sample.payload().to_bytes().as_ref()) {
+                    offer(&self.tx, &assembler, c);
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
-/// Feeds a chunk to an assembler and publishes a completed version if it is newer.
-fn offer(tx: &tokio::sync::watch::Sender<Option<(u64, Arc<Vec<u8>>)>>, assembler: &Mutex<WeightsAssembler>, chunk: WeightsChunk) {
-    let done = assembler.lock().expect("assembler lock").push(chunk);
+/// Feeds a chunk to an assembler and publishes a completed version if it is newer, or from
+/// another learner incarnation.
+fn offer(tx: &tokio::sync::watch::Sender<Option<Weights>>, assembler: &Mutex<WeightsAssembler>, chunk: WeightsChunk) {
+    let mut assembler = assembler.lock().expect("assembler lock");
+    let done = assembler.push(chunk);
+    let learner = assembler.learner();
+    drop(assembler);
     match done {
         Ok(Some((version, blob))) => {
             tx.send_if_modified(|cur| {
-                if cur.as_ref().is_none_or(|(v, _)| version > *v) {
-                    *cur = Some((version, Arc::new(blob)));
+                if cur.as_ref().is_none_or(|w| w.learner != learner || version > w.version) {
+                    *cur = Some(Weights { learner, version, blob: Arc::new(blob) });
                     true
                 } else {
                     false

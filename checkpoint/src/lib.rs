@@ -6,6 +6,7 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
@@ -15,6 +16,10 @@ pub const MODEL_FILE: &str = "model.bpk";
 pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT: u32 = 1;
+/// The directory of a run that holds its checkpoints.
+pub const DIR: &str = "checkpoints";
+/// The file in a checkpoints root naming the newest complete checkpoint.
+pub const LATEST_FILE: &str = "latest";
 
 /// Counters a resumed run continues from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -48,7 +53,8 @@ pub struct Checkpoint {
     pub optimizer: Vec<u8>,
 }
 
-fn hex(bytes: &[u8]) -> String {
+/// The sha256 of `bytes` in lowercase hex, as the manifest stores it.
+pub fn hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
@@ -67,14 +73,9 @@ fn sync_dir(dir: &Path) {
 
 /// Writes a checkpoint under `run_dir/checkpoints/` and points `latest` at it; returns its dir.
 pub fn write(run_dir: &Path, manifest_base: Manifest, model: &[u8], optimizer: &[u8]) -> anyhow::Result<PathBuf> {
-    let root = run_dir.join("checkpoints");
-    std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
-    let name = format!("{:08}", manifest_base.counters.version);
-    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir(&tmp)?;
+    let root = run_dir.join(DIR);
+    let name = dir_name(manifest_base.counters.version);
+    let tmp = begin(&root, &name)?;
     write_synced(&tmp.join(MODEL_FILE), model)?;
     write_synced(&tmp.join(OPTIMIZER_FILE), optimizer)?;
     let manifest = Manifest {
@@ -83,18 +84,78 @@ pub fn write(run_dir: &Path, manifest_base: Manifest, model: &[u8], optimizer: &
         ..manifest_base
     };
     write_synced(&tmp.join(MANIFEST_FILE), serde_json::to_string_pretty(&manifest)?.as_bytes())?;
-    sync_dir(&tmp);
-    let dest = root.join(&name);
+    commit(&root, &tmp, &name)
+}
+
+/// The directory name of a version: zero-padded, so that names sort like versions.
+pub fn dir_name(version: u64) -> String {
+    format!("{version:08}")
+}
+
+/// The checkpoints root (the directory holding the version directories and `latest`) of `path`:
+/// `path/checkpoints` when `path` is a run directory, else `path` itself.
+pub fn root_of(path: &Path) -> PathBuf {
+    let nested = path.join(DIR);
+    if nested.is_dir() { nested } else { path.to_path_buf() }
+}
+
+/// Creates a fresh temporary directory under `root` in which checkpoint `name` is assembled. Its
+/// name starts with `.tmp-`, so [`list`] and [`resolve`] never take it for a checkpoint; the
+/// counter keeps two writers in one process apart.
+pub fn begin(root: &Path, name: &str) -> anyhow::Result<PathBuf> {
+    static SERIAL: AtomicU64 = AtomicU64::new(0);
+    std::fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
+    let tmp = root.join(format!(".tmp-{name}-{}-{}", std::process::id(), SERIAL.fetch_add(1, Ordering::Relaxed)));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    Ok(tmp)
+}
+
+/// Renames the complete temporary directory `tmp` (from [`begin`], files synced) to `root/name`,
+/// replacing an older copy, then points `root/latest` at it by rename; returns the new directory.
+pub fn commit(root: &Path, tmp: &Path, name: &str) -> anyhow::Result<PathBuf> {
+    sync_dir(tmp);
+    let dest = root.join(name);
     if dest.exists() {
         std::fs::remove_dir_all(&dest)?;
     }
-    std::fs::rename(&tmp, &dest)?;
-    sync_dir(&root);
+    std::fs::rename(tmp, &dest).with_context(|| format!("cannot rename {} to {}", tmp.display(), dest.display()))?;
+    sync_dir(root);
     let latest_tmp = root.join(format!(".latest-{}", std::process::id()));
     write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
-    std::fs::rename(&latest_tmp, root.join("latest"))?;
-    sync_dir(&root);
+    std::fs::rename(&latest_tmp, root.join(LATEST_FILE))?;
+    sync_dir(root);
     Ok(dest)
+}
+
+/// The complete checkpoints under a checkpoints root, oldest version first. Temporary
+/// directories and directories without a readable manifest of this format are not checkpoints
+/// (yet) and are skipped; a missing root is an empty list.
+pub fn list(root: &Path) -> anyhow::Result<Vec<(PathBuf, Manifest)>> {
+    let entries = match std::fs::read_dir(root) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", root.display())),
+    };
+    let mut out = Vec::new();
+    for entry in entries {
+        let path = entry?.path();
+        let is_version = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+        if is_version && path.is_dir()
+            && let Ok((dir, manifest)) = read_manifest(&path)
+        {
+            out.push((dir, manifest));
+        }
+    }
+    out.sort_by_key(|(_, m)| m.counters.version);
+    Ok(out)
+}
+
+/// The version `root/latest` names, if it names one.
+pub fn latest_version(root: &Path) -> Option<u64> {
+    std::fs::read_to_string(root.join(LATEST_FILE)).ok()?.trim().parse().ok()
 }
 
 /// Resolves `path` — a run directory, its `checkpoints/` directory, a `latest` file, or one
@@ -191,6 +252,23 @@ mod tests {
         std::fs::write(run.join("checkpoints/.tmp-00000003-1/model.bpk"), b"half").unwrap();
         assert_eq!(load(&run).unwrap().manifest.counters.version, 2);
         assert!(load(&run.join("nothing")).is_err());
+        std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn list_skips_temporary_and_incomplete_directories() {
+        let run = temp("list");
+        assert!(list(&run.join(DIR)).unwrap().is_empty(), "a missing root lists nothing");
+        write(&run, manifest(5), b"m5", b"o5").unwrap();
+        write(&run, manifest(12), b"m12", b"o12").unwrap();
+        let root = root_of(&run);
+        assert_eq!(root, run.join(DIR));
+        assert_eq!(root_of(&root), root);
+        std::fs::create_dir_all(root.join("00000020")).unwrap(); // no manifest yet
+        std::fs::create_dir_all(root.join(".tmp-00000021-1-0")).unwrap();
+        let versions: Vec<u64> = list(&root).unwrap().iter().map(|(_, m)| m.counters.version).collect();
+        assert_eq!(versions, [5, 12]);
+        assert_eq!(latest_version(&root), Some(12));
         std::fs::remove_dir_all(run).ok();
     }
 }

@@ -1,0 +1,152 @@
+//! `StatusService`: what the learner is doing, for `crowdnav status`. The learner owns a
+//! [`SharedStatus`] and updates it from its loop (the `record_*` methods take what the loop
+//! already has: admission results, `ReplayStore::stats()`, the batches it trains on); the
+//! service answers with a copy plus the server's own refusal counters.
+
+use std::sync::{Arc, Mutex};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use anyhow::Context;
+use crowdnav_replay::{Reject, ReplayStats, Rollout};
+use tonic::{Request, Response, Status};
+
+use crate::conn::{ClientOptions, connect};
+use crate::pb::status_service_client::StatusServiceClient;
+use crate::pb::status_service_server::StatusService;
+use crate::pb::{ActorStatus, StatusRequest};
+use crate::server::ServerCounters;
+
+pub use crate::pb::StatusSnapshot;
+
+/// The learner's status, shared between its loop (writer) and the status service (reader).
+pub type SharedStatus = Arc<Mutex<StatusSnapshot>>;
+
+fn now_unix_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// The actor a rollout source names: the last segment of its key, as in the zenoh key
+/// `crowdnav/<run>/rollouts/<actor>` and the gRPC source `grpc/<peer>/rollouts/<actor>`.
+fn actor_of(source: &str) -> &str {
+    source.rsplit('/').next().unwrap_or(source)
+}
+
+impl StatusSnapshot {
+    /// A snapshot of run `run`, ready to share.
+    pub fn shared(run: &str) -> SharedStatus {
+        Arc::new(Mutex::new(StatusSnapshot { run: run.to_string(), updated_unix_ms: now_unix_ms(), ..Default::default() }))
+    }
+
+    fn actor(&mut self, id: &str) -> &mut ActorStatus {
+        let i = match self.actors.iter().position(|a| a.actor_id == id) {
+            Some(i) => i,
+            None => {
+                self.actors.push(ActorStatus { actor_id: id.to_string(), ..Default::default() });
+                self.actors.len() - 1
+            }
+        };
+        &mut self.actors[i]
+    }
+
+    /// Counts one admission result (`ReplayStore::admit_bytes`) against the sending actor.
+    pub fn record_admission(&mut self, source: &str, result: &Result<(), Reject>) {
+        let now = now_unix_ms();
+        let actor = self.actor(actor_of(source));
+        actor.last_seen_unix_ms = now;
+        match result {
+            Ok(()) => actor.accepted += 1,
+            Err(e) => *actor.rejected.entry(e.kind().to_string()).or_default() += 1,
+        }
+        self.updated_unix_ms = now;
+    }
+
+    /// Copies the replay store's totals.
+    pub fn record_replay(&mut self, stats: &ReplayStats) {
+        self.queue_depth = stats.queue_depth as u64;
+        self.accepted = stats.accepted;
+        self.rejected = stats.rejected.clone();
+        self.dropped_stale = stats.dropped_stale;
+        self.updated_unix_ms = now_unix_ms();
+    }
+
+    /// Notes the policy version each actor's chunks had when the learner, at `learner_version`,
+    /// trained on them.
+    pub fn record_batch(&mut self, batch: &[Rollout], learner_version: u64) {
+        for r in batch {
+            let actor = self.actor(&r.actor_id);
+            actor.policy_version = r.policy_version;
+            actor.version_lag = learner_version.saturating_sub(r.policy_version);
+        }
+        self.updated_unix_ms = now_unix_ms();
+    }
+
+    /// Sets the learner's counters and throughput.
+    pub fn record_progress(&mut self, version: u64, env_steps: u64, episodes: u64, env_steps_per_s: f64) {
+        (self.version, self.env_steps, self.episodes, self.env_steps_per_s) = (version, env_steps, episodes, env_steps_per_s);
+        self.updated_unix_ms = now_unix_ms();
+    }
+}
+
+pub(crate) struct StatusServer {
+    pub(crate) status: SharedStatus,
+    pub(crate) counters: Arc<ServerCounters>,
+}
+
+#[tonic::async_trait]
+impl StatusService for StatusServer {
+    async fn get(&self, _: Request<StatusRequest>) -> Result<Response<StatusSnapshot>, Status> {
+        let mut snapshot = self.status.lock().map_err(|_| Status::internal("the learner's status lock is poisoned"))?.clone();
+        snapshot.rpc_unauthenticated = self.counters.unauthenticated();
+        snapshot.rpc_oversized = self.counters.oversized();
+        Ok(Response::new(snapshot))
+    }
+}
+
+/// Asks a learner's server for its status.
+pub async fn fetch_status(url: &str, opts: &ClientOptions) -> anyhow::Result<StatusSnapshot> {
+    let mut client = StatusServiceClient::new(connect(url, opts).await?);
+    Ok(client.get(StatusRequest {}).await.with_context(|| format!("{url}: Status"))?.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn admissions_and_batches_are_kept_per_actor() {
+        let mut s = StatusSnapshot::default();
+        s.record_admission("crowdnav/run/rollouts/a0", &Ok(()));
+        s.record_admission("grpc/127.0.0.1/rollouts/a1", &Err(Reject::Duplicate { got: 1, last: 1 }));
+        s.record_admission("grpc/127.0.0.1/rollouts/a1", &Err(Reject::Duplicate { got: 1, last: 2 }));
+        let rollout = Rollout { actor_id: "a0".into(), policy_version: 4, ..test_rollout() };
+        s.record_batch(&[rollout], 6);
+        assert_eq!(s.actors.len(), 2);
+        assert_eq!((s.actors[0].accepted, s.actors[0].policy_version, s.actors[0].version_lag), (1, 4, 2));
+        assert_eq!(s.actors[1].rejected.get("duplicate"), Some(&2));
+    }
+
+    fn test_rollout() -> Rollout {
+        Rollout {
+            actor_id: String::new(),
+            incarnation: 0,
+            sequence: 0,
+            policy_version: 0,
+            steps: 0,
+            envs: 0,
+            slots: 0,
+            robot: vec![],
+            spatial: vec![],
+            visible: vec![],
+            actions: vec![],
+            log_probs: vec![],
+            values: vec![],
+            rewards: vec![],
+            masks: vec![],
+            timeouts: vec![],
+            next_values: vec![],
+            hidden: vec![],
+            episodes: vec![],
+            bootstrap: None,
+        }
+    }
+}

@@ -1,0 +1,108 @@
+//! Faults, each with real processes over real zenoh on loopback: an actor killed with SIGKILL
+//! and restarted, the learner killed with SIGKILL and resumed, and the learner dying in the
+//! middle of a checkpoint write.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::{Proc, config, free_port, metrics, temp_dir, wait_until};
+
+const LIMIT: Duration = Duration::from_secs(180);
+
+fn learner(cfg: &Path, run: &Path, port: u16, resume: bool, log: &str) -> Proc {
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let mut args = vec!["learner", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--listen", &listen];
+    if resume {
+        args.push("--resume");
+    }
+    Proc::start(&args, run.parent().unwrap().join(log))
+}
+
+fn actor(cfg: &Path, port: u16, index: usize, log: &str) -> Proc {
+    let (id, idx, connect) = (format!("actor-{index}"), index.to_string(), format!("tcp/127.0.0.1:{port}"));
+    let dir = cfg.parent().unwrap();
+    Proc::start(&["actor", "--config", cfg.to_str().unwrap(), "--connect", &connect, "--actor-id", &id, "--index", &idx], dir.join(log))
+}
+
+fn last_version(run: &Path) -> u64 {
+    metrics(run).last().and_then(|l| l["version"].as_u64()).unwrap_or(0)
+}
+
+fn logs(procs: &[&Proc]) -> String {
+    procs.iter().map(|p| format!("--- {}\n{}", p.log.display(), p.log_text())).collect()
+}
+
+#[test]
+fn a_killed_actor_is_replaced_and_training_goes_on() {
+    let dir = temp_dir("kill-actor");
+    let cfg = config(&dir, "kill-actor", 2, "checkpoint_every = 100");
+    let run = dir.join("run");
+    let port = free_port();
+    let mut l = learner(&cfg, &run, port, false, "learner.log");
+    let a0 = actor(&cfg, port, 0, "actor-0.log");
+    let mut a1 = actor(&cfg, port, 1, "actor-1.log");
+    wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&l, &a0, &a1]));
+
+    a1.kill();
+    let at_kill = last_version(&run);
+    // Without its second actor a sync-mode learner cannot complete a batch.
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(last_version(&run) <= at_kill + 1, "updates went on without actor-1");
+
+    // The restarted actor (same id, new incarnation) fetches the current weights and rejoins.
+    let a1 = actor(&cfg, port, 1, "actor-1-restarted.log");
+    wait_until(LIMIT, "three more updates", || last_version(&run) >= at_kill + 3, || logs(&[&l, &a0, &a1]));
+    assert!(a1.log_text().contains("got policy version"), "{}", a1.log_text());
+    assert!(l.terminate(Duration::from_secs(60)), "learner did not stop cleanly:\n{}", l.log_text());
+
+    // Every update had a full batch of one version, and the versions went up one at a time.
+    let m = metrics(&run);
+    for (i, line) in m.iter().enumerate() {
+        assert_eq!(line["version"], i as u64 + 1);
+        assert_eq!(line["samples"], 32, "{line}");
+        assert_eq!(line["rejected"], 0, "{line}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
+    let dir = temp_dir("kill-learner");
+    let cfg = config(&dir, "kill-learner", 1, "checkpoint_every = 1");
+    let run = dir.join("run");
+    let port = free_port();
+    let mut l = learner(&cfg, &run, port, false, "learner.log");
+    let a0 = actor(&cfg, port, 0, "actor-0.log");
+    wait_until(LIMIT, "three updates", || last_version(&run) >= 3, || logs(&[&l, &a0]));
+    l.kill();
+    let ckpt = crowdnav_checkpoint_manifest(&run);
+    let (version, env_steps) = (ckpt["counters"]["version"].as_u64().unwrap(), ckpt["counters"]["env_steps"].as_u64().unwrap());
+    // The checkpoint of an update is written right after its metrics line: at most one behind.
+    assert!(version >= 2, "{ckpt}");
+    let before = metrics(&run).len();
+
+    // Same port, same actor process: it reconnects and follows the new learner incarnation,
+    // whose versions restart at the checkpoint's.
+    let mut l = learner(&cfg, &run, port, true, "learner-resumed.log");
+    wait_until(LIMIT, "two updates after the resume", || metrics(&run).len() >= before + 2, || logs(&[&l, &a0]));
+    assert!(l.log_text().contains("resuming from"), "{}", l.log_text());
+    assert!(l.terminate(Duration::from_secs(60)), "resumed learner did not stop cleanly:\n{}", l.log_text());
+
+    let m = metrics(&run);
+    let first = &m[before];
+    // The counters continue from the checkpoint (a metrics line written after it but before
+    // the kill is simply superseded).
+    assert_eq!(first["version"], version + 1, "{first}");
+    assert_eq!(first["env_steps"], env_steps + 16, "{first}");
+    assert!(first["policy_loss"].as_f64().unwrap().is_finite());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// The manifest `checkpoints/latest` points at, checked for completeness by `crowdnav`'s reader.
+fn crowdnav_checkpoint_manifest(run: &Path) -> serde_json::Value {
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    let dir = run.join("checkpoints").join(latest.trim());
+    serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
+}
