@@ -264,16 +264,16 @@ fn learner_and_actors_on_separate_hosts_train_through_a_router() {
 }
 
 /// A router that dies mid-run is replaced on the same address; the learner and the actors redial
-/// it by themselves and training goes on. Async mode (`max_policy_lag`), because a chunk or a
-/// weights broadcast lost in the outage would stall sync mode, whose actors wait for exactly the
-/// next version.
+/// it by themselves and training goes on. Sync mode, the harder case: its actors wait for exactly
+/// the next version, so a weights broadcast or a chunk lost in the outage must be recovered (the
+/// actor re-queries `weights/latest` and re-sends its last chunk).
 #[test]
 fn training_survives_a_router_restart() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let mut c = Cluster::new("r", 2);
     let listen = format!("tcp/{}:7447", c.addr("router"));
     let first_router = c.start("router", "router-1", &["router", "--listen", &listen]);
-    let learner = c.start_run(1_000 * PER_UPDATE, "max_policy_lag = 2");
+    let learner = c.start_run(1_000 * PER_UPDATE, "max_policy_lag = 0");
     c.wait_for_updates(2, Duration::from_secs(300));
     c.signal(first_router, libc::SIGKILL);
     // Nothing can be trained while no router is there (but the update in progress).

@@ -107,3 +107,24 @@ fn same_seed_one_actor_gives_identical_losses() {
     assert_eq!(a.len(), 2);
     assert_eq!(a, b);
 }
+
+#[test]
+fn async_mode_trains_on_lagged_chunks_and_reports_the_lag() {
+    let dir = temp_dir("async");
+    let cfg = common::config(&dir, "async", 2, "checkpoint_every = 100\nmax_policy_lag = 2");
+    let run = dir.join("run");
+    train(&cfg, &run, 32 * 6, false);
+    let m = metrics(&run);
+    assert!(m.len() >= 6, "{m:?}");
+    for (i, line) in m.iter().enumerate() {
+        assert_eq!(line["version"], i as u64 + 1);
+        // Actors outpace this learner: what lags too far is refused as stale, nothing else.
+        let rejects = line["rejects"].as_object().unwrap();
+        assert!(rejects.keys().all(|k| k == "stale"), "{line}");
+        assert!(line["policy_lag_max"].as_u64().unwrap() <= 2, "{line}");
+        let lag = line["policy_lag_mean"].as_f64().unwrap();
+        assert!((0.0..=2.0).contains(&lag), "{line}");
+        assert!(line["policy_loss"].as_f64().unwrap().is_finite() && line["value_loss"].as_f64().unwrap().is_finite());
+    }
+    std::fs::remove_dir_all(dir).ok();
+}

@@ -94,6 +94,8 @@ struct MetricsLine<'a> {
     timeout_rate: f64,
     mean_return: f64,
     rejected: u64,
+    /// Rejected chunks by reason (`stale`, `malformed`, `unauthenticated`, …).
+    rejects: std::collections::HashMap<String, u64>,
     /// Admitted chunks dropped unused because the learner moved past their lag limit.
     dropped_stale: u64,
 }
@@ -234,6 +236,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             timeout_rate: rate("timeout"),
             mean_return: recent.iter().map(|e| e.episode_return as f64).sum::<f64>() / recent.len().max(1) as f64,
             rejected: store.stats().rejected.values().sum(),
+            rejects: store.stats().rejected,
             dropped_stale: store.stats().dropped_stale,
         };
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;

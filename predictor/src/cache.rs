@@ -26,6 +26,8 @@ pub struct CacheStats {
     pub hits: u64,
     /// Predicted pedestrians recomputed (the AV changed an input of theirs at some step).
     pub misses: u64,
+    /// Requests with both: some pedestrians recomputed, the others answered from the cache.
+    pub partial: u64,
     /// AV-free rollouts computed (cache fills).
     pub fills: u64,
 }
@@ -47,6 +49,7 @@ pub struct ExactCache {
     capacity: usize,
     hits: AtomicU64,
     misses: AtomicU64,
+    partial: AtomicU64,
     fills: AtomicU64,
 }
 
@@ -58,11 +61,19 @@ impl Default for ExactCache {
 
 impl ExactCache {
     pub fn with_capacity(capacity: usize) -> ExactCache {
-        ExactCache { map: Mutex::new(HashMap::new()), capacity, hits: AtomicU64::new(0), misses: AtomicU64::new(0), fills: AtomicU64::new(0) }
+        ExactCache {
+            map: Mutex::new(HashMap::new()),
+            capacity,
+            hits: AtomicU64::new(0),
+            misses: AtomicU64::new(0),
+            partial: AtomicU64::new(0),
+            fills: AtomicU64::new(0),
+        }
     }
 
     pub fn stats(&self) -> CacheStats {
-        CacheStats { hits: self.hits.load(Ordering::Relaxed), misses: self.misses.load(Ordering::Relaxed), fills: self.fills.load(Ordering::Relaxed) }
+        let load = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        CacheStats { hits: load(&self.hits), misses: load(&self.misses), partial: load(&self.partial), fills: load(&self.fills) }
     }
 
     pub fn len(&self) -> usize {
@@ -111,10 +122,14 @@ impl ExactCache {
         let groups: Vec<Group> = requests.iter().map(request_group).collect();
         let records: Vec<&[Option<RowStep>]> = entries.iter().map(|e| e.as_deref().expect("filled").as_slice()).collect();
         let mut preds = Vec::new();
-        let computed = engine.run_reusing(&groups, &records, dropout, &mut preds) as u64;
-        let predicted: u64 = preds.iter().map(|p| p.len() as u64).sum();
-        self.hits.fetch_add(predicted - computed, Ordering::Relaxed);
-        self.misses.fetch_add(computed, Ordering::Relaxed);
+        let computed = engine.run_reusing(&groups, &records, dropout, &mut preds);
+        for (&c, p) in computed.iter().zip(&preds) {
+            self.hits.fetch_add((p.len() - c) as u64, Ordering::Relaxed);
+            self.misses.fetch_add(c as u64, Ordering::Relaxed);
+            if c > 0 && c < p.len() {
+                self.partial.fetch_add(1, Ordering::Relaxed);
+            }
+        }
         for ((req, p), o) in requests.iter().zip(&preds).zip(out.iter_mut()) {
             write_forecasts(req, p, o);
         }

@@ -192,7 +192,7 @@ fn cell_rows(net: &FastNet, n: usize, z: &mut [f32], c: &mut [f32], h_out: &mut 
 unsafe fn cell_avx2(net: &FastNet, n: usize, z: &[f32], c: &mut [f32], h_out: &mut [f32], o: &mut [[f32; OUT]]) {
     use std::arch::x86_64::*;
     assert!(z.len() >= n * GATES && c.len() >= n * HID && h_out.len() >= n * HID && o.len() >= n && net.out_w.len() == OUT * HID);
-    for r in 0..n {
+    for (r, or) in o[..n].iter_mut().enumerate() {
         unsafe {
             let zr = z.as_ptr().add(r * GATES);
             let cr = c.as_mut_ptr().add(r * HID);
@@ -219,7 +219,7 @@ unsafe fn cell_avx2(net: &FastNet, n: usize, z: &[f32], c: &mut [f32], h_out: &m
             for (m, a) in acc.iter().enumerate() {
                 let mut l = [0.0f32; 8];
                 _mm256_storeu_ps(l.as_mut_ptr(), *a);
-                o[r][m] = ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7])) + net.out_b[m];
+                or[m] = ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7])) + net.out_b[m];
             }
         }
     }
@@ -359,24 +359,30 @@ unsafe fn hidden_block<const R: usize>(panel: *const f32, x: *const f32, z: *mut
     }
 }
 
+/// 1.5·2²³: adding it rounds to an integer (no rounding instruction needed), which is then the
+/// difference of the bit patterns (no float → int conversion either).
+const MAGIC: f32 = 12_582_912.0;
+/// ln 2 split in two for the range reduction (Cephes).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// The Cephes `expf` polynomial, highest degree first.
+#[allow(clippy::excessive_precision)]
+const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+
 /// `exp(x)` for |x| ≲ 87, relative error ≈ 2e-7 (Cephes `expf` polynomial), written so that
 /// loops over slices vectorise.
 #[inline(always)]
 pub fn exp_fast(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    // n = round(x / ln 2) with the 1.5·2²³ trick (no rounding instruction needed); the integer n
-    // is then the difference of the bit patterns (no float → int conversion either).
-    const MAGIC: f32 = 12_582_912.0;
+    // n = round(x / ln 2).
     let t = x * std::f32::consts::LOG2_E + MAGIC;
     let n = t - MAGIC;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let r = x - n * LN2_HI - n * LN2_LO;
     let r2 = r * r;
-    let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    let mut p = EXP_POLY[0];
+    for c in &EXP_POLY[1..] {
+        p = p * r + c;
+    }
     let e = p * r2 + r + 1.0;
     let n_int = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
     e * f32::from_bits(((n_int + 127) as u32) << 23)
@@ -388,15 +394,14 @@ pub fn exp_fast(x: f32) -> f32 {
 #[inline]
 fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     use std::arch::x86_64::*;
-    const MAGIC: f32 = 12_582_912.0;
     let set = _mm256_set1_ps;
     let x = _mm256_min_ps(_mm256_max_ps(x, set(-87.0)), set(88.0));
     let t = _mm256_fmadd_ps(x, set(std::f32::consts::LOG2_E), set(MAGIC));
     let n = _mm256_sub_ps(t, set(MAGIC));
-    let r = _mm256_fmadd_ps(n, set(2.121_944_4e-4), _mm256_fnmadd_ps(n, set(0.693_359_4), x));
+    let r = _mm256_fnmadd_ps(n, set(LN2_LO), _mm256_fnmadd_ps(n, set(LN2_HI), x));
     let r2 = _mm256_mul_ps(r, r);
-    let mut p = set(1.987_569_1e-4);
-    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1] {
+    let mut p = set(EXP_POLY[0]);
+    for &c in &EXP_POLY[1..] {
         p = _mm256_fmadd_ps(p, r, set(c));
     }
     let e = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), set(1.0));
@@ -467,6 +472,32 @@ mod tests {
         for k in 0..v.len() {
             assert!((v[k] - want_t[k]).abs() < 3e-7, "tanh {k}");
             assert!((s[k] - want_s[k]).abs() < 3e-7, "sigmoid {k}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_activations_match_std() {
+        use std::arch::x86_64::*;
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        for k in (-400..400).step_by(8) {
+            let x: [f32; 8] = std::array::from_fn(|l| (k + l as i32) as f32 * 0.05);
+            let (mut e, mut t, mut s) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+            // SAFETY: AVX2 and FMA are available (checked above).
+            unsafe {
+                let v = _mm256_loadu_ps(x.as_ptr());
+                _mm256_storeu_ps(e.as_mut_ptr(), exp8(v));
+                _mm256_storeu_ps(t.as_mut_ptr(), tanh8(v));
+                _mm256_storeu_ps(s.as_mut_ptr(), sigmoid8(v));
+            }
+            for l in 0..8 {
+                let want = (x[l] as f64).exp();
+                assert!(((e[l] as f64 - want) / want).abs() < 1e-6, "exp {}", x[l]);
+                assert!((t[l] - x[l].tanh()).abs() < 3e-7, "tanh {}", x[l]);
+                assert!((s[l] - 1.0 / (1.0 + (-x[l]).exp())).abs() < 3e-7, "sigmoid {}", x[l]);
+            }
         }
     }
 }

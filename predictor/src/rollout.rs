@@ -1,12 +1,16 @@
 //! The 11-step closed-loop rollout (spec `predictor.md` §4, and §7 for the RL env) for a batch
-//! of groups, all stepped together: every LSTM step runs once for the active pedestrians of all
+//! of groups, all stepped together: every LSTM step runs once for the stepped pedestrians of all
 //! groups (test windows, or the requests of all envs of a vector step).
 //!
 //! A group holds up to 6 observed frames of pedestrians (with presence, for the RL env), the
 //! vehicles of frames 0..=10 (true states; the AV, in the RL env, is just one more entry) and the
-//! grid convention. Observed steps 0..=5 step the pedestrians present in that frame; steps 6..=10
-//! step those present in frame 5, fed back their mean displacement, with grids from predicted
-//! positions and finite-difference velocities (including the frame-6 quirk of §4.3).
+//! grid convention. The pedestrians present in frame 5 are predicted: observed steps 0..=5 step
+//! them in the frames where they are present, steps 6..=10 feed back their mean displacement,
+//! with grids from predicted positions and finite-difference velocities (including the frame-6
+//! quirk of §4.3). The authors also step the pedestrians that left before frame 5, but nothing
+//! uses those outputs, so here they only count as neighbours (at their observed positions).
+//!
+//! [`Engine::run_reusing`] reuses a recorded rollout (the exact cache, [`crate::cache`]).
 
 use rand::Rng;
 
@@ -126,8 +130,8 @@ pub struct StepRecord {
     pub io: RowStep,
 }
 
-/// Whether row `i` is stepped at step `s`: observed steps step the rows present in their frame,
-/// predicted steps those present in frame 5.
+/// Whether row `i` takes part in step `s` (as a neighbour, and stepped if predicted): at observed
+/// steps the rows present in their frame, at predicted steps those present in frame 5.
 #[inline]
 fn active_at(g: &Group, s: usize, i: usize) -> bool {
     g.present[g.at(s.min(OBS - 1), i)]
@@ -145,7 +149,8 @@ struct GState {
     mu4: Vec<[f32; 2]>,
     stepped4: Vec<bool>,
     active: Vec<usize>,
-    /// Rows run through the LSTM: all of them, or with a record only those whose inputs left it.
+    /// Predicted rows run through the LSTM: all of them, or with a record only those whose inputs
+    /// left it.
     computed: Vec<bool>,
     /// Index of each predicted row in the group's prediction list.
     pred: Vec<usize>,
@@ -237,15 +242,15 @@ impl Engine {
 
     /// [`Engine::run`] reusing recorded rollouts: `records[g][step * n + row]` is the trace of
     /// group `g` *without the last vehicle of every step* (the AV), `None` where a row is not
-    /// stepped. A row's step is reused as long
-    /// as its inputs equal the record's: its state and dropout masks are then those of the record
-    /// too, and the fast path computes a row the same whatever it is batched with, so the result
-    /// is bit for bit that of [`Engine::run`]. The pedestrian grid can only differ once some
-    /// neighbour has moved off its recorded state, and the vehicle grid (a max-pool, so order
-    /// does not matter) only by the last vehicle. A row whose inputs differ replays its recorded
-    /// steps to rebuild its LSTM state, then is computed from there on. Not for dropout `on`.
-    /// Returns the number of predicted rows that were computed.
-    pub fn run_reusing(&mut self, groups: &[Group], records: &[&[Option<RowStep>]], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>) -> usize {
+    /// stepped. A row's step is reused as long as its inputs equal the record's: its LSTM state
+    /// and dropout masks are then those of the record too, and the fast path computes a row the
+    /// same whatever it is batched with, so the result is bit for bit that of [`Engine::run`].
+    /// The pedestrian grid can only differ once some neighbour has moved off its recorded state,
+    /// and the vehicle grid (a max-pool, so order does not matter) only by the last vehicle. A row
+    /// whose inputs differ replays its recorded steps to rebuild its LSTM state, then is computed
+    /// from there on. Not for dropout `on`. Returns, per group, how many predicted rows were
+    /// computed.
+    pub fn run_reusing(&mut self, groups: &[Group], records: &[&[Option<RowStep>]], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>) -> Vec<usize> {
         assert!(!matches!(dropout, Dropout::On { .. }), "fresh dropout masks cannot be reused");
         assert_eq!(groups.len(), records.len());
         self.rollout(groups, Some(records), dropout, out, None)
@@ -258,7 +263,7 @@ impl Engine {
         dropout: Dropout,
         out: &mut Vec<Vec<PedPrediction>>,
         mut trace: Option<&mut Vec<StepRecord>>,
-    ) -> usize {
+    ) -> Vec<usize> {
         let total: usize = groups.iter().map(|g| g.n()).sum();
         self.lstm.h.clear();
         self.lstm.h.resize(total * HID, 0.0);
@@ -447,7 +452,7 @@ impl Engine {
                 gs.mu_prev[i] = mu;
             }
         }
-        st.iter().zip(out.iter()).map(|(gs, preds)| preds.iter().filter(|p| gs.computed[p.row]).count()).sum()
+        st.iter().zip(out.iter()).map(|(gs, preds)| preds.iter().filter(|p| gs.computed[p.row]).count()).collect()
     }
 }
 

@@ -79,8 +79,9 @@ fn cache_is_exact(dropout: DropoutMode, model: Pretrained) {
     assert!(episodes >= 4, "whole episodes ran ({episodes})");
     assert!(compared > 1000, "{compared} forecasts compared");
     assert_eq!(mismatched, 0, "cached forecasts differ from uncached ones ({mismatched} of {compared})");
-    // Both paths were exercised: served from the cache, and recomputed because of the AV.
-    assert!(stats.hits > 0 && stats.misses > 0, "{stats:?}");
+    // Both paths were exercised: served from the cache, and recomputed because of the AV, also
+    // within one request (per-pedestrian reuse).
+    assert!(stats.hits > 0 && stats.misses > 0 && stats.partial > 0, "{stats:?}");
 }
 
 #[test]

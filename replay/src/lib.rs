@@ -325,19 +325,31 @@ impl ReplayStore {
         }
     }
 
-    /// Takes chunks, oldest first, until they hold at least `min_envs` env sequences of policy
-    /// versions within the lag limit; None (and nothing taken) if there are not enough yet.
+    /// Takes chunks until they hold at least `min_envs` env sequences: the newest policy version
+    /// first, and in arrival order within a version (in sync mode all are of the current version,
+    /// so this is arrival order). Preferring fresh chunks keeps the lag of async mode low when
+    /// actors outpace the learner; what is left behind ages out in [`set_version`](Self::set_version).
+    /// None (and nothing taken) if there are not enough yet.
     pub fn take_batch(&mut self, min_envs: usize) -> Option<Vec<Rollout>> {
         if self.envs_waiting() < min_envs {
             return None;
         }
-        let mut out = Vec::new();
+        let mut order: Vec<usize> = (0..self.queue.len()).collect();
+        order.sort_by_key(|&i| (std::cmp::Reverse(self.queue[i].policy_version), i));
         let mut envs = 0;
-        while envs < min_envs {
-            let r = self.queue.pop_front().expect("counted above");
-            envs += r.envs;
-            out.push(r);
+        let mut take = vec![false; self.queue.len()];
+        for i in order {
+            if envs >= min_envs {
+                break;
+            }
+            envs += self.queue[i].envs;
+            take[i] = true;
         }
+        let (mut out, mut keep) = (Vec::new(), VecDeque::new());
+        for (r, t) in self.queue.drain(..).zip(take) {
+            if t { out.push(r) } else { keep.push_back(r) }
+        }
+        self.queue = keep;
         Some(out)
     }
 }

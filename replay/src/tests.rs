@@ -165,3 +165,19 @@ fn advancing_the_version_drops_what_is_now_too_old() {
     }
     assert!(s.is_full());
 }
+
+#[test]
+fn batches_take_the_newest_version_first() {
+    let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 2, capacity: 8, ..cfg() });
+    s.set_version(2);
+    admit(&mut s, &chunk("a", 1, 0, 0, 1)).unwrap();
+    admit(&mut s, &chunk("b", 1, 0, 2, 1)).unwrap();
+    admit(&mut s, &chunk("c", 1, 0, 1, 1)).unwrap();
+    admit(&mut s, &chunk("d", 1, 0, 2, 1)).unwrap();
+    let batch = s.take_batch(3).unwrap();
+    let ids: Vec<&str> = batch.iter().map(|r| r.actor_id.as_str()).collect();
+    assert_eq!(ids, ["b", "c", "d"], "both of version 2, then one of version 1; handed out in arrival order");
+    assert_eq!(s.len(), 1);
+    s.set_version(3);
+    assert!(s.is_empty(), "the version-0 chunk aged out");
+}
