@@ -22,6 +22,40 @@ pub enum Command {
     /// PCG / UAW-PCG inference time per env step: faithful (one env, every pedestrian every
     /// step), worst case (60 pedestrians) and amortised over a batched training rollout.
     Predictor(crowdnav_predictor::cli::BenchArgs),
+    /// The learner's ingest over real zenoh sessions on loopback: synthetic actors publish signed
+    /// `uaw_pcg_pred`-sized rollout chunks flat out, the learner decodes, verifies, admits and
+    /// batches them; then the `paper` network's weights are broadcast to N actor sessions.
+    Ingest(IngestArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct IngestArgs {
+    /// Synthetic actor sessions publishing rollouts.
+    #[arg(long, default_value_t = 4)]
+    actors: usize,
+    /// Envs per rollout chunk.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Steps per rollout chunk.
+    #[arg(long, default_value_t = 30)]
+    steps: usize,
+    /// Pedestrian slots per observation (the chunk carries the max visible; HBS scenes: 1–60).
+    #[arg(long, default_value_t = 20)]
+    slots: usize,
+    /// Features per pedestrian slot (42: UAW-PCG prediction; 14: PCG/GT; 2: no prediction).
+    #[arg(long, default_value_t = 42)]
+    width: usize,
+    /// Seconds of ingest to time.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Actor sessions receiving each weights broadcast.
+    #[arg(long, default_value_t = 8)]
+    receivers: usize,
+    /// Weight broadcasts to time.
+    #[arg(long, default_value_t = 5)]
+    rounds: usize,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
 }
 
 #[derive(clap::Args, Debug)]
@@ -85,7 +119,40 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
         Command::Mpc(args) => bench_mpc(args, data),
         Command::Train(args) => bench_train(args, data),
         Command::Predictor(args) => crowdnav_predictor::cli::run_bench(args.with_data_dir(data)),
+        Command::Ingest(args) => bench_ingest(args),
     }
+}
+
+fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
+    let r = crowdnav_learner::ingest_bench::run(&crowdnav_learner::ingest_bench::IngestBench {
+        actors: a.actors,
+        envs: a.envs,
+        steps: a.steps,
+        slots: a.slots,
+        width: a.width,
+        seconds: a.seconds,
+        weight_receivers: a.receivers,
+        weight_rounds: a.rounds,
+    })?;
+    match a.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&r)?),
+        Format::Table => {
+            print_table(
+                &["measure", "value"],
+                &[
+                    vec!["ingest env steps/s".into(), format!("{:.0}", r.env_steps_per_s)],
+                    vec!["ingest MB/s".into(), format!("{:.0}", r.megabytes_per_s)],
+                    vec!["chunk".into(), format!("{} env steps, {} bytes", r.chunk_env_steps, r.chunk_bytes)],
+                    vec!["chunks accepted / rejected".into(), format!("{} / {}", r.chunks_accepted, r.rejected)],
+                    vec![
+                        format!("weights broadcast to {} ({} MB)", r.weights.receivers, r.weights.bytes / 1_000_000),
+                        format!("median {:.1} ms, max {:.1} ms", r.weights.median_ms, r.weights.max_ms),
+                    ],
+                ],
+            );
+        }
+    }
+    Ok(())
 }
 
 fn bench_mpc(args: MpcArgs, data: Option<&Path>) -> anyhow::Result<()> {

@@ -3,6 +3,7 @@
 //! device, broadcasts each new policy version, writes checkpoints and metrics.
 
 pub use crowdnav_checkpoint as checkpoint;
+pub mod ingest_bench;
 pub mod ppo;
 pub mod run;
 

@@ -5,6 +5,9 @@
 //! late joiners on the queryable `weights/latest`. Locally every process is a zenoh peer on
 //! loopback with multicast scouting off (no daemon); scaled out, peers connect to zenoh routers.
 
+/// The zenoh the sessions are of, for callers that name its types.
+pub use zenoh;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
