@@ -32,6 +32,8 @@ impl Config {
         cfg.env.validate().with_context(|| format!("{}", path.display()))?;
         cfg.ppo.validate().with_context(|| format!("{}", path.display()))?;
         cfg.zenoh.validate().with_context(|| format!("{}", path.display()))?;
+        cfg.learner.validate().with_context(|| format!("{}", path.display()))?;
+        cfg.actor.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
 }

@@ -97,8 +97,10 @@ pub struct PlannerArgs {
     /// `--planner policy` the default is the configuration the checkpoint was trained with.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// `--planner policy`: a run directory, its checkpoints/, a `latest` file or a version dir.
-    #[arg(long, value_name = "PATH")]
+    /// `--planner policy`: a run directory, its checkpoints/, a `latest` file or a version dir;
+    /// or a gRPC server, grpc://HOST:PORT[/VERSION] (its latest without VERSION), pulled into the
+    /// user cache first (token from $CROWDNAV_GRPC_TOKEN; grpcs:// with $CROWDNAV_GRPC_CA for TLS).
+    #[arg(long, value_name = "PATH|URL")]
     pub checkpoint: Option<PathBuf>,
 }
 
@@ -110,6 +112,15 @@ pub struct Built {
 }
 
 impl PlannerArgs {
+    /// Replaces a `grpc://` `--checkpoint` by the local copy pulled from the server, so that the
+    /// rest only ever sees a path.
+    pub fn fetch_remote_checkpoint(&mut self) -> anyhow::Result<()> {
+        if let Some(spec) = self.checkpoint.as_deref().filter(|c| crate::remote::is_remote(c)) {
+            self.checkpoint = Some(crate::remote::fetch_checkpoint(spec)?);
+        }
+        Ok(())
+    }
+
     /// The env config this planner runs under: the file's, with the CLI overrides.
     pub fn env_config(&self) -> anyhow::Result<EnvConfig> {
         let mut env = self.base_config()?.env;
@@ -258,7 +269,8 @@ pub struct Args {
     per_episode_intrusion: bool,
 }
 
-pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
+    args.planner.fetch_remote_checkpoint()?;
     let Built { mut env, mut planner, mpc } = args.planner.build(data, args.split)?;
     let bar = progress(env.scenarios().len() as u64, "episodes");
     let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| bar.inc(1));

@@ -8,6 +8,7 @@ mod eval;
 mod output;
 mod plot;
 mod policy_planner;
+mod remote;
 mod render;
 mod router;
 mod scenarios;
@@ -65,6 +66,23 @@ enum Command {
     Router(router::Args),
     /// Learning curves of a run directory as a PNG.
     Plot(plot::Args),
+    /// Serve a run's checkpoints over gRPC until Ctrl-C, for `crowdnav checkpoint list|pull` and
+    /// `crowdnav eval --checkpoint grpc://HOST:PORT` on other machines. A learner with
+    /// `[learner] grpc_listen` serves its own checkpoints already.
+    ///
+    /// Example: crowdnav checkpoints --dir runs/local --listen 0.0.0.0:7449 --token-file token
+    Checkpoints(remote::ServeArgs),
+    /// List or download the checkpoints of a gRPC server (a learner or `crowdnav checkpoints`).
+    ///
+    /// Examples: crowdnav checkpoint list --server http://10.0.0.5:7448;
+    /// crowdnav checkpoint pull --server http://10.0.0.5:7448 --version 120 --out ckpts
+    #[command(subcommand)]
+    Checkpoint(remote::CheckpointCommand),
+    /// Ask a running learner (`[learner] grpc_listen`) what it is doing: its policy version, env
+    /// steps per second, the replay queue, and each actor's version lag and rejected chunks.
+    ///
+    /// Example: crowdnav status --server http://127.0.0.1:7448
+    Status(remote::StatusArgs),
 }
 
 fn main() {
@@ -91,6 +109,9 @@ fn main() {
         Command::Actor(a) => train::actor(a, data),
         Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Checkpoints(a) => remote::serve(a),
+        Command::Checkpoint(c) => remote::checkpoint(c),
+        Command::Status(a) => remote::status(a),
         Command::Predictor(c) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
     };
     if let Err(e) = result {

@@ -40,7 +40,8 @@ pub struct Args {
     size: u32,
 }
 
-pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
+    args.planner.fetch_remote_checkpoint()?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("scenario_{}.png", args.scenario)));
     let kind = OutKind::of(&out)?;
     if kind == OutKind::Gif && args.step.is_some() {

@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use crowdnav_actor::{LinkConfig, Transport};
 use crowdnav_env::{EnvConfig, PredictionMode, Split, TrajectoryPredictor};
 use crowdnav_policy::PolicyConfig;
 use serde::{Deserialize, Serialize};
@@ -184,6 +185,11 @@ pub struct ActorArgs {
     /// The learner's (or a zenoh router's) endpoint, e.g. tcp/127.0.0.1:7447.
     #[arg(long, value_name = "ENDPOINT")]
     connect: Vec<String>,
+    /// Reach the learner over gRPC instead of zenoh, at its `[learner] grpc_listen` address,
+    /// e.g. http://10.0.0.5:7448 (sets [actor] transport = "grpc" and learner_url; the token
+    /// comes from [actor] grpc_token_file or $CROWDNAV_GRPC_TOKEN).
+    #[arg(long, value_name = "URL", conflicts_with = "connect")]
+    learner_url: Option<String>,
     /// Unique name of this actor in the run.
     #[arg(long, default_value = "actor-0")]
     actor_id: String,
@@ -249,6 +255,18 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
         cfg.zenoh.connect = args.connect.clone();
         cfg.zenoh.listen.clear();
     }
+    if let Some(url) = args.learner_url {
+        (cfg.actor.transport, cfg.actor.learner_url) = (Transport::Grpc, Some(url));
+        cfg.actor.validate().context("--learner-url")?;
+    }
+    let link = match cfg.actor.transport {
+        Transport::Zenoh => LinkConfig::Zenoh(cfg.zenoh.clone()),
+        Transport::Grpc => {
+            let token = crate::remote::token(cfg.actor.grpc_token_file.as_deref()).context("config field `actor.grpc_token_file`")?;
+            let url = cfg.actor.learner_url.clone().expect("validated: grpc has a learner_url");
+            LinkConfig::Grpc { url, opts: crowdnav_rpc::ClientOptions { token, ca_pem: cfg.actor.grpc_ca.clone(), tls_domain: None } }
+        }
+    };
     let predictor = predictor_for(&mut cfg.env, &cfg.run, data)?;
     let set = load_scenarios(data, &cfg.env)?;
     let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
@@ -262,7 +280,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
         predictor,
         policy,
         steps: cfg.ppo.steps,
-        zenoh: cfg.zenoh.clone(),
+        link,
         settings: cfg.actor.clone(),
         sync: cfg.learner.max_policy_lag == 0,
         stop: install_stop_handler(),
@@ -313,6 +331,12 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let resolved_path = run_dir.join("config.toml");
     std::fs::write(&resolved_path, &resolved)?;
 
+    // gRPC actors find the learner at [actor] learner_url, which must be where it listens.
+    let grpc_actors = cfg.actor.transport == Transport::Grpc;
+    anyhow::ensure!(
+        !grpc_actors || cfg.learner.grpc_listen.is_some(),
+        "config field `learner.grpc_listen`: `actor.transport = \"grpc\"` needs the learner's gRPC server, at the address `actor.learner_url` names"
+    );
     let stop = install_stop_handler();
     let exe = std::env::current_exe()?;
     let connect = cfg.zenoh.listen[0].replace("0.0.0.0", "127.0.0.1");
@@ -324,7 +348,10 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
         if let Some(d) = data {
             cmd.arg("--data").arg(d);
         }
-        cmd.args(["actor", "--config"]).arg(&resolved_path).args(["--connect", &connect, "--actor-id", &id, "--index", &i.to_string()]);
+        cmd.args(["actor", "--config"]).arg(&resolved_path).args(["--actor-id", &id, "--index", &i.to_string()]);
+        if !grpc_actors {
+            cmd.args(["--connect", &connect]);
+        }
         cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
         let child = cmd.spawn().with_context(|| format!("cannot start {id}"))?;
         tracing::info!("started {id} (pid {})", child.id());
@@ -333,6 +360,11 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let batch = cfg.run.actors * cfg.actor.envs;
     let result = learner_run(&cfg, resolved, run_dir.clone(), args.steps, args.resume, batch, !args.quiet, stop);
     for (id, child) in children {
+        // zenoh actors have been told to stop by the learner; gRPC has no such message.
+        if grpc_actors {
+            // SAFETY: signals a child of ours that has not been reaped yet.
+            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        }
         reap(child, &id, Duration::from_secs(10));
     }
     let summary = result?;

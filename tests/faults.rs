@@ -106,3 +106,40 @@ fn crowdnav_checkpoint_manifest(run: &Path) -> serde_json::Value {
     let dir = run.join("checkpoints").join(latest.trim());
     serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
 }
+
+#[test]
+fn a_learner_killed_while_writing_a_checkpoint_leaves_the_previous_one() {
+    let dir = temp_dir("kill-ckpt");
+    let cfg = config(&dir, "kill-ckpt", 1, "checkpoint_every = 1");
+    let run = dir.join("run");
+    let port = free_port();
+    // The learner aborts (as a kill would) at its third checkpoint commit: the files of
+    // version 3 are written and synced, nothing is renamed yet.
+    let mut l = {
+        let listen = format!("tcp/127.0.0.1:{port}");
+        let args = ["learner", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--listen", &listen];
+        Proc::start_with_env(&args, dir.join("learner.log"), &[("CROWDNAV_FAILPOINT", "checkpoint-commit:3")])
+    };
+    let a0 = actor(&cfg, port, 0, "actor-0.log");
+    let status = l.wait(LIMIT).unwrap_or_else(|| panic!("the learner did not hit its failpoint\n{}", logs(&[&l, &a0])));
+    assert!(!status.success());
+    assert!(l.log_text().contains("aborting at checkpoint-commit"), "{}", l.log_text());
+
+    let root = run.join("checkpoints");
+    assert_eq!(std::fs::read_to_string(root.join("latest")).unwrap().trim(), "00000002");
+    let partial: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-")).collect();
+    assert_eq!(partial.len(), 1, "the interrupted write is left as a temporary directory");
+    assert!(!root.join("00000003").exists());
+    let c = crowdnav_learner::checkpoint::load(&run).expect("the previous checkpoint is intact (sha256 verified)");
+    assert_eq!(c.manifest.counters.version, 2);
+
+    // Resuming continues from version 2 and clears the leftover.
+    let mut l = learner(&cfg, &run, port, true, "learner-resumed.log");
+    wait_until(LIMIT, "a checkpoint after the resume", || crowdnav_learner::checkpoint::latest_version(&root) >= Some(4), || logs(&[&l, &a0]));
+    assert!(l.log_text().contains("removed 1 partial checkpoint"), "{}", l.log_text());
+    assert!(l.terminate(Duration::from_secs(60)), "{}", l.log_text());
+    let m = metrics(&run);
+    let resumed = m.iter().position(|x| x["version"] == 3 && x["env_steps"] == 48).expect("version 3 trained again after the resume");
+    assert!(resumed >= 2);
+    std::fs::remove_dir_all(dir).ok();
+}

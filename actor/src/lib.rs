@@ -1,6 +1,6 @@
 //! `crowdnav-actor`: one actor process. It steps a vector of environments (with the configured
-//! predictor), acts with the newest policy it has, and publishes T-step rollout chunks over
-//! zenoh. New weights are reassembled in the background and applied between chunks only, so a
+//! predictor), acts with the newest policy it has, and sends T-step rollout chunks to the learner
+//! over zenoh or gRPC (`link.rs`). New weights are reassembled in the background and applied between chunks only, so a
 //! chunk is always collected by a single policy version.
 
 use std::sync::Arc;
@@ -11,10 +11,26 @@ use burn::tensor::Device;
 use crowdnav_env::{EnvConfig, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
-use crowdnav_transport::{Keys, Weights, WeightsListener, ZenohConfig};
+use crowdnav_transport::Weights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+mod link;
+use link::Link;
+pub use link::LinkConfig;
+
+/// How an actor reaches its learner.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// zenoh (`[zenoh]`): peer to peer on a LAN, or through `crowdnav router`.
+    #[default]
+    Zenoh,
+    /// The learner's gRPC server (`[learner] grpc_listen`), at `learner_url`: one TCP (or TLS)
+    /// connection, for sites where zenoh cannot run.
+    Grpc,
+}
 
 /// The `[actor]` section: how much each actor process runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -30,11 +46,51 @@ pub struct ActorSettings {
     /// sequence number: a learner that has it rejects the copy as a duplicate), in case it was
     /// lost while a link was down.
     pub resend_after_s: f64,
+    /// zenoh (default) or grpc.
+    pub transport: Transport,
+    /// With `transport = "grpc"`: the learner's gRPC server, `http://HOST:PORT` or
+    /// `https://HOST:PORT`.
+    pub learner_url: Option<String>,
+    /// With `transport = "grpc"`: a file holding the learner's bearer token
+    /// (`learner.grpc_token_file`); `CROWDNAV_GRPC_TOKEN` is used when unset.
+    pub grpc_token_file: Option<std::path::PathBuf>,
+    /// With an `https://` learner_url: the PEM file of the CA that signed the learner's certificate.
+    pub grpc_ca: Option<std::path::PathBuf>,
 }
 
 impl Default for ActorSettings {
     fn default() -> Self {
-        ActorSettings { envs: 8, threads: 1, connect_timeout_s: 120.0, resend_after_s: 10.0 }
+        ActorSettings {
+            envs: 8,
+            threads: 1,
+            connect_timeout_s: 120.0,
+            resend_after_s: 10.0,
+            transport: Transport::Zenoh,
+            learner_url: None,
+            grpc_token_file: None,
+            grpc_ca: None,
+        }
+    }
+}
+
+impl ActorSettings {
+    /// Checks the gRPC fields, naming the field of a bad value. They may be set with
+    /// `transport = "zenoh"` too, so that one config serves actors started either way
+    /// (`crowdnav actor --learner-url` picks gRPC).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if let Some(url) = &self.learner_url {
+            let https = url.starts_with("https://");
+            anyhow::ensure!(https || url.starts_with("http://"), "config field `actor.learner_url`: `{url}` must start with http:// or https://");
+            anyhow::ensure!(
+                !https || self.grpc_ca.is_some(),
+                "config field `actor.grpc_ca`: the https:// learner_url `{url}` needs the PEM file of the CA that signed the learner's certificate"
+            );
+        }
+        anyhow::ensure!(
+            self.transport != Transport::Grpc || self.learner_url.is_some(),
+            "config field `actor.learner_url`: `actor.transport = \"grpc\"` needs the learner's URL, e.g. \"http://127.0.0.1:7448\""
+        );
+        Ok(())
     }
 }
 
@@ -48,7 +104,7 @@ pub struct ActorRun {
     pub predictor: Option<Arc<dyn TrajectoryPredictor>>,
     pub policy: PolicyConfig,
     pub steps: usize,
-    pub zenoh: ZenohConfig,
+    pub link: LinkConfig,
     pub settings: ActorSettings,
     /// Sync mode: wait for the next version after each chunk (exact on-policy PPO).
     pub sync: bool,
@@ -60,21 +116,14 @@ pub struct ActorRun {
 /// Runs the actor until `stop` is set or the learner says stop.
 pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let keys = Keys::new(&a.run)?;
-    let (session, listener, publisher, stop_sub) = rt.block_on(async {
-        let session = crowdnav_transport::open(&a.zenoh).await?;
-        let listener = WeightsListener::new(&session, &keys).await?;
-        let publisher = crowdnav_transport::rollout_publisher(&session, &keys, &a.actor_id).await?;
-        let stop_sub = crowdnav_transport::control_subscriber(&session, &keys).await?;
-        anyhow::Ok((session, listener, publisher, stop_sub))
-    })?;
-    let learner_stop = stop_sub.flag();
+    let mut link = rt.block_on(Link::open(&a.link, &a.run, &a.actor_id))?;
+    let learner_stop = link.learner_stop();
     let stopped = || a.stop.load(Ordering::Relaxed) || learner_stop.load(Ordering::Relaxed);
     let deadline = Duration::from_secs_f64(a.settings.connect_timeout_s);
-    let first = rt.block_on(listener.fetch_latest(&session, &keys, deadline))?;
+    let first = rt.block_on(link.first_weights(deadline))?;
     tracing::info!("{}: got policy version {first}", a.actor_id);
     let device = Device::flex();
-    let mut latest = listener.latest();
+    let mut latest = link.latest();
     let (mut held, mut model) = load_latest(&latest, &a.policy, &device)?;
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
@@ -96,9 +145,10 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
             crowdnav_proto::sign_chunk(&mut msg, key);
         }
         sequence += 1;
-        let bytes = msg.encode_to_vec();
-        let send = |bytes: &[u8]| rt.block_on(async { publisher.put(bytes.to_vec()).await }).map_err(|e| anyhow::anyhow!("publish rollout: {e}"));
-        send(&bytes)?;
+        let bytes = crowdnav_rpc::Bytes::from(msg.encode_to_vec());
+        if unless_stopped(&rt, &stopped, link.send(&bytes)).transpose()?.is_none() {
+            break;
+        }
         tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());
         // New weights are applied between chunks only; in sync mode the next chunk waits for them.
         // A restarted learner (another incarnation) is followed even to a lower version.
@@ -115,14 +165,14 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
                 }
                 // A broadcast missed while the link was down must not stall us: ask now and then.
                 if waited.elapsed() > Duration::from_secs(2) {
-                    if let Err(e) = rt.block_on(listener.query_latest(&session, &keys)) {
-                        tracing::debug!("{}: weights/latest: {e}", a.actor_id);
-                    }
+                    rt.block_on(link.refresh_weights())?;
                     waited = Instant::now();
                 }
                 if since_sent.elapsed().as_secs_f64() > a.settings.resend_after_s {
                     tracing::info!("{}: no version after {} for {:.0} s; sending chunk {} again", a.actor_id, held.version, a.settings.resend_after_s, sequence - 1);
-                    send(&bytes)?;
+                    if unless_stopped(&rt, &stopped, link.send(&bytes)).transpose()?.is_none() {
+                        return Ok(());
+                    }
                     since_sent = Instant::now();
                 }
             }
@@ -137,6 +187,20 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     }
     tracing::info!("{}: stopping after {sequence} chunks", a.actor_id);
     Ok(())
+}
+
+/// Runs `fut` unless a stop is requested first (checked every 100 ms; None then): a send waits
+/// as long as the learner is unreachable (a gRPC sink retries until it is back).
+fn unless_stopped<T>(rt: &tokio::runtime::Runtime, stopped: &dyn Fn() -> bool, fut: impl Future<Output = T>) -> Option<T> {
+    rt.block_on(async {
+        tokio::pin!(fut);
+        loop {
+            tokio::select! {
+                out = &mut fut => return Some(out),
+                _ = tokio::time::sleep(Duration::from_millis(100)) => if stopped() { return None },
+            }
+        }
+    })
 }
 
 /// The newest weights: their identity (blob dropped) and the network built from them.

@@ -115,8 +115,11 @@ pub fn begin(root: &Path, name: &str) -> anyhow::Result<PathBuf> {
 
 /// Renames the complete temporary directory `tmp` (from [`begin`], files synced) to `root/name`,
 /// replacing an older copy, then points `root/latest` at it by rename; returns the new directory.
+/// (While an older copy of the same version is being replaced, `latest` may name a directory
+/// that is briefly missing: [`resolve`] then falls back to the newest complete checkpoint.)
 pub fn commit(root: &Path, tmp: &Path, name: &str) -> anyhow::Result<PathBuf> {
     sync_dir(tmp);
+    failpoint("checkpoint-commit");
     let dest = root.join(name);
     if dest.exists() {
         std::fs::remove_dir_all(&dest)?;
@@ -128,6 +131,36 @@ pub fn commit(root: &Path, tmp: &Path, name: &str) -> anyhow::Result<PathBuf> {
     std::fs::rename(&latest_tmp, root.join(LATEST_FILE))?;
     sync_dir(root);
     Ok(dest)
+}
+
+/// Crash injection for the fault tests: with `CROWDNAV_FAILPOINT=<name>:<n>` the process aborts,
+/// as if killed, the n-th time it reaches failpoint `<name>` (`checkpoint-commit`: a checkpoint's
+/// files are written and synced, nothing is renamed yet). Unset, it costs one env lookup.
+fn failpoint(name: &str) {
+    static HITS: AtomicU64 = AtomicU64::new(0);
+    let Ok(spec) = std::env::var("CROWDNAV_FAILPOINT") else { return };
+    let Some((point, n)) = spec.split_once(':') else { return };
+    if point == name && n.parse::<u64>().is_ok_and(|n| HITS.fetch_add(1, Ordering::SeqCst) + 1 == n) {
+        eprintln!("CROWDNAV_FAILPOINT={spec}: aborting at {name}");
+        std::process::abort();
+    }
+}
+
+/// Deletes what interrupted writers left under a checkpoints root (`.tmp-*` directories,
+/// `.latest-*` files); only the run's single writer may call it, before it writes.
+pub fn remove_partial(root: &Path) -> anyhow::Result<usize> {
+    let Ok(entries) = std::fs::read_dir(root) else { return Ok(0) };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(".tmp-") || name.starts_with(".latest-") {
+            if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) }
+                .with_context(|| format!("cannot remove {}", path.display()))?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
 }
 
 /// The complete checkpoints under a checkpoints root, oldest version first. Temporary
@@ -176,7 +209,16 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     let name = std::fs::read_to_string(&latest).with_context(|| format!("cannot read {}", latest.display()))?;
     let name = name.trim();
     anyhow::ensure!(!name.is_empty() && !name.contains(['/', '\\']) && name != "..", "{}: bad content `{name}`", latest.display());
-    Ok(latest.parent().expect("a file has a parent").join(name))
+    let root = latest.parent().expect("a file has a parent");
+    let dir = root.join(name);
+    if !dir.join(MANIFEST_FILE).is_file() {
+        // Only while a same-version rewrite is between its two renames (see `commit`).
+        if let Some((newest, _)) = list(root)?.pop() {
+            tracing::warn!("{} names {name}, which is incomplete; using {}", latest.display(), newest.display());
+            return Ok(newest);
+        }
+    }
+    Ok(dir)
 }
 
 /// Reads a checkpoint's manifest only (no model bytes): what callers need to pick a config.
@@ -269,6 +311,23 @@ mod tests {
         let versions: Vec<u64> = list(&root).unwrap().iter().map(|(_, m)| m.counters.version).collect();
         assert_eq!(versions, [5, 12]);
         assert_eq!(latest_version(&root), Some(12));
+        std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn a_latest_naming_a_missing_directory_falls_back_and_leftovers_are_removed() {
+        let run = temp("fallback");
+        write(&run, manifest(4), b"m4", b"o4").unwrap();
+        write(&run, manifest(6), b"m6", b"o6").unwrap();
+        let root = root_of(&run);
+        // A crash in a same-version rewrite, between removing the old copy and renaming the new.
+        std::fs::remove_dir_all(root.join("00000006")).unwrap();
+        std::fs::create_dir_all(root.join(".tmp-00000006-9-0")).unwrap();
+        std::fs::write(root.join(".latest-9"), b"00000006\n").unwrap();
+        assert_eq!(load(&run).unwrap().manifest.counters.version, 4);
+        assert_eq!(remove_partial(&root).unwrap(), 2);
+        assert_eq!(remove_partial(&root).unwrap(), 0);
+        assert_eq!(list(&root).unwrap().len(), 1);
         std::fs::remove_dir_all(run).ok();
     }
 }

@@ -7,6 +7,7 @@
 
 use std::collections::VecDeque;
 use std::io::Write;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,6 +18,8 @@ use burn::tensor::{Bytes, Device};
 use crowdnav_policy::PolicyConfig;
 use crowdnav_proto::EpisodeStats;
 use crowdnav_replay::{AdmissionConfig, ReplayStore};
+use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerTls, Services, StatusSnapshot, WeightsHub};
+use crowdnav_transport::zenoh::{handlers::FifoChannelHandler, pubsub::Subscriber, sample::Sample};
 use crowdnav_transport::{Keys, WeightsBroadcaster, ZenohConfig};
 use serde::{Deserialize, Serialize};
 
@@ -35,11 +38,117 @@ pub struct LearnerSettings {
     pub ingest_capacity: usize,
     /// Versions a chunk may lag (0: sync mode, exact PPO).
     pub max_policy_lag: u64,
+    /// Also serve gRPC on this address (e.g. "127.0.0.1:7448"): rollouts and weights for actors
+    /// with `[actor] transport = "grpc"`, the run's checkpoints, and `crowdnav status`. None or
+    /// "": off.
+    pub grpc_listen: Option<String>,
+    /// A file holding the bearer token every gRPC call (but health) must carry. Without one the
+    /// server is open to anyone who can reach it: leave it out on loopback only.
+    pub grpc_token_file: Option<PathBuf>,
+    /// PEM certificate chain of the gRPC server: TLS (https://) instead of plaintext. Needs
+    /// `grpc_tls_key`.
+    pub grpc_tls_cert: Option<PathBuf>,
+    /// PEM private key of `grpc_tls_cert`.
+    pub grpc_tls_key: Option<PathBuf>,
 }
 
 impl Default for LearnerSettings {
     fn default() -> Self {
-        LearnerSettings { checkpoint_every: 50, max_chunk_bytes: 64 << 20, ingest_capacity: 64, max_policy_lag: 0 }
+        LearnerSettings {
+            checkpoint_every: 50,
+            max_chunk_bytes: 64 << 20,
+            ingest_capacity: 64,
+            max_policy_lag: 0,
+            grpc_listen: None,
+            grpc_token_file: None,
+            grpc_tls_cert: None,
+            grpc_tls_key: None,
+        }
+    }
+}
+
+impl LearnerSettings {
+    /// Checks what can be checked without touching files, naming the field of a bad value.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.grpc_addr()?;
+        anyhow::ensure!(
+            self.grpc_tls_cert.is_some() == self.grpc_tls_key.is_some(),
+            "config fields `learner.grpc_tls_cert` and `learner.grpc_tls_key`: give both (TLS) or neither (plaintext)"
+        );
+        let needs_listen = self.grpc_token_file.is_some() || self.grpc_tls_cert.is_some();
+        anyhow::ensure!(
+            !needs_listen || self.grpc_addr()?.is_some(),
+            "config field `learner.grpc_listen`: set it (e.g. \"127.0.0.1:7448\") to serve gRPC, or drop the other `learner.grpc_*` fields"
+        );
+        Ok(())
+    }
+
+    /// The gRPC listen address, None when gRPC is off.
+    fn grpc_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
+        let Some(listen) = self.grpc_listen.as_deref().map(str::trim).filter(|l| !l.is_empty()) else { return Ok(None) };
+        let addr = listen
+            .parse()
+            .with_context(|| format!("config field `learner.grpc_listen`: `{listen}` is not an address like 127.0.0.1:7448 or 0.0.0.0:7448"))?;
+        Ok(Some(addr))
+    }
+
+    /// The gRPC server's settings (reading the token file), None when gRPC is off.
+    pub fn grpc_server_config(&self) -> anyhow::Result<Option<ServerConfig>> {
+        self.validate()?;
+        let Some(addr) = self.grpc_addr()? else { return Ok(None) };
+        let mut config = ServerConfig::new(addr);
+        config.max_chunk_bytes = self.max_chunk_bytes;
+        config.token = match &self.grpc_token_file {
+            Some(path) => Some(crowdnav_rpc::read_token_file(path).context("config field `learner.grpc_token_file`")?),
+            None => {
+                if !addr.ip().is_loopback() {
+                    tracing::warn!("the gRPC server on {addr} takes requests from anyone who can reach it: set `learner.grpc_token_file`");
+                }
+                None
+            }
+        };
+        if let (Some(cert_pem), Some(key_pem)) = (&self.grpc_tls_cert, &self.grpc_tls_key) {
+            config.tls = Some(ServerTls { cert_pem: cert_pem.clone(), key_pem: key_pem.clone() });
+        }
+        Ok(Some(config))
+    }
+}
+
+/// Where rollout chunks come from: the zenoh subscriber, and the gRPC rollout service when it is
+/// on. Both give `(source, bytes)` for the same admission.
+struct Ingest {
+    zenoh: Subscriber<FifoChannelHandler<Sample>>,
+    grpc: Option<RolloutReceiver>,
+}
+
+impl Ingest {
+    /// Waits up to `timeout` for one chunk from either source and hands it to `admit`. Without
+    /// gRPC this blocks on zenoh's channel directly, exactly as before gRPC existed; with it,
+    /// both channels are awaited together on the runtime (no polling).
+    fn next(&mut self, rt: &tokio::runtime::Runtime, timeout: Duration, mut admit: impl FnMut(&str, &[u8])) -> anyhow::Result<()> {
+        let Some(grpc) = &mut self.grpc else {
+            match self.zenoh.recv_timeout(timeout) {
+                Ok(Some(sample)) => admit(&sample.key_expr().to_string(), &sample.payload().to_bytes()),
+                Ok(None) => {}
+                Err(e) => anyhow::bail!("rollout subscriber closed: {e}"),
+            }
+            return Ok(());
+        };
+        let zenoh = &self.zenoh;
+        rt.block_on(async {
+            tokio::select! {
+                sample = zenoh.recv_async() => {
+                    let sample = sample.map_err(|e| anyhow::anyhow!("rollout subscriber closed: {e}"))?;
+                    admit(&sample.key_expr().to_string(), &sample.payload().to_bytes());
+                }
+                item = grpc.recv() => {
+                    let (source, bytes) = item.context("the gRPC rollout service stopped")?;
+                    admit(&source, &bytes);
+                }
+                _ = tokio::time::sleep(timeout) => {}
+            }
+            anyhow::Ok(())
+        })
     }
 }
 
@@ -129,6 +238,12 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     };
 
     let d = r.policy.spatial_width;
+    // This learner is the run's only checkpoint writer: what a killed predecessor left half
+    // written goes.
+    let removed = checkpoint::remove_partial(&checkpoint::root_of(&r.run_dir))?;
+    if removed > 0 {
+        tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
+    }
     let mut store = ReplayStore::new(AdmissionConfig {
         steps: r.ppo.steps,
         spatial_width: d,
@@ -148,11 +263,33 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         let s = crowdnav_transport::rollout_subscriber(&session, &keys, r.settings.ingest_capacity.max(1)).await?;
         anyhow::Ok((session, b, s))
     })?;
+    // The gRPC face, when configured: the same chunks, weights and checkpoints as over zenoh,
+    // plus the status that `crowdnav status` shows (kept current either way: it is cheap).
+    let status = StatusSnapshot::shared(&r.run);
+    let (server, grpc_rollouts, hub) = match r.settings.grpc_server_config()? {
+        Some(config) => {
+            let root = r.run_dir.join(checkpoint::DIR);
+            // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
+            std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
+            let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
+            let hub = WeightsHub::new();
+            let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
+            let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
+            tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());
+            (Some(server), Some(rx), Some(hub))
+        }
+        None => (None, None, None),
+    };
+    let mut ingest = Ingest { zenoh: subscriber, grpc: grpc_rollouts };
     let publish = |ppo: &Ppo, version: u64| -> anyhow::Result<()> {
         let blob = crowdnav_policy::to_bytes(&ppo.model)?;
+        if let Some(hub) = &hub {
+            hub.publish(version, &blob);
+        }
         rt.block_on(broadcaster.publish(version, &blob))
     };
     publish(&ppo, counters.version)?;
+    status.lock().expect("status lock").record_progress(counters.version, counters.env_steps, counters.episodes, 0.0);
     tracing::info!("learner up: run `{}`, policy version {}, waiting for {} env sequences per update", r.run, counters.version, r.batch_envs);
 
     let metrics_path = r.run_dir.join("metrics.jsonl");
@@ -191,17 +328,15 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             if r.stop.load(Ordering::Relaxed) {
                 break None;
             }
-            match subscriber.recv_timeout(Duration::from_millis(200)) {
-                Ok(Some(sample)) => {
-                    let key = sample.key_expr().to_string();
-                    let bytes = sample.payload().to_bytes();
-                    let _ = store.admit_bytes(&key, &bytes);
-                }
-                Ok(None) => {}
-                Err(e) => anyhow::bail!("rollout subscriber closed: {e}"),
-            }
+            ingest.next(&rt, Duration::from_millis(200), |source, bytes| {
+                let admitted = store.admit_bytes(source, bytes);
+                let mut s = status.lock().expect("status lock");
+                s.record_admission(source, &admitted);
+                s.record_replay(&store.stats());
+            })?;
         };
         let Some(batch) = batch else { break };
+        status.lock().expect("status lock").record_batch(&batch, counters.version);
         let t0 = Instant::now();
         let stats = ppo.update(&batch, counters.version as usize);
         let update_s = t0.elapsed().as_secs_f64();
@@ -240,6 +375,11 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             dropped_stale: store.stats().dropped_stale,
         };
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        {
+            let mut s = status.lock().expect("status lock");
+            s.record_replay(&store.stats());
+            s.record_progress(counters.version, counters.env_steps, counters.episodes, line.env_steps_per_s);
+        }
         bar.set_position(counters.env_steps);
         let lag = if r.settings.max_policy_lag > 0 { format!(" | lag {:.1}", stats.policy_lag_mean) } else { String::new() };
         bar.set_message(format!(
@@ -251,10 +391,16 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         }
     }
     bar.finish_and_clear();
-    if updates_this_run > 0 || last_checkpoint.is_none() {
+    // The final checkpoint, unless the newest one already holds this version (rewriting it
+    // would open a window in which `latest` names a directory being replaced).
+    if checkpoint::latest_version(&checkpoint::root_of(&r.run_dir)) != Some(counters.version) {
         last_checkpoint = Some(write_checkpoint(&ppo, counters)?);
     }
+    let last_checkpoint = last_checkpoint.or_else(|| checkpoint::resolve(&r.run_dir).ok());
     let _ = rt.block_on(crowdnav_transport::send_stop(&session, &keys));
+    if let Some(server) = server {
+        rt.block_on(server.shutdown())?;
+    }
     let wall = start.elapsed().as_secs_f64();
     let summary = RunSummary {
         counters,

@@ -117,6 +117,16 @@ pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<Weigh
         .collect()
 }
 
+/// A complete, verified policy version as an actor receives it, over zenoh or gRPC alike (one
+/// type, so the actor's loop does not care which transport brought it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Weights {
+    /// The incarnation of the learner that published it.
+    pub learner: u64,
+    pub version: u64,
+    pub blob: std::sync::Arc<Vec<u8>>,
+}
+
 /// Reassembles weight chunks as they arrive (any order, duplicates ignored) and verifies the
 /// sha256; chunks of an older version than the one being assembled are dropped, unless they come
 /// from a new learner incarnation (a restarted learner), which starts the ordering afresh.
@@ -128,7 +138,11 @@ pub struct WeightsAssembler {
     version: Option<u64>,
     /// The newest version completed: its late duplicates and anything older are dropped.
     completed: Option<u64>,
-    parts: Vec<Option<Vec<u8>>>,
+    /// Pieces received, by index: memory follows what arrived, not what a header claims.
+    parts: std::collections::BTreeMap<u32, Vec<u8>>,
+    count: u32,
+    /// Bytes held in `parts`, never above `total`.
+    held: u64,
     digest: Vec<u8>,
     total: u64,
     max_bytes: u64,
@@ -142,7 +156,8 @@ impl WeightsAssembler {
 
     /// Adds a chunk; returns `(version, blob)` once a version is complete and verified.
     pub fn push(&mut self, c: WeightsChunk) -> Result<Option<(u64, Vec<u8>)>, WireError> {
-        if c.count == 0 || c.index >= c.count || c.total_bytes > self.max_bytes {
+        // Every piece holds at least one byte (one empty piece for an empty blob).
+        if c.count == 0 || c.index >= c.count || c.total_bytes > self.max_bytes || u64::from(c.count) > c.total_bytes.max(1) {
             return Err(WireError::Weights(format!(
                 "chunk {}/{} of {} bytes is malformed or over the {} byte limit",
                 c.index, c.count, c.total_bytes, self.max_bytes
@@ -160,19 +175,29 @@ impl WeightsAssembler {
             _ => {
                 // A newer version replaces a half-assembled older one.
                 self.version = Some(c.version);
-                self.parts = vec![None; c.count as usize];
+                self.parts.clear();
+                self.held = 0;
+                self.count = c.count;
                 self.digest = c.sha256.to_vec();
                 self.total = c.total_bytes;
             }
         }
-        if c.count as usize != self.parts.len() || c.sha256.as_ref() != self.digest.as_slice() || c.total_bytes != self.total {
+        if c.count != self.count || c.sha256.as_ref() != self.digest.as_slice() || c.total_bytes != self.total {
             return Err(WireError::Weights(format!("chunk {} of version {} disagrees with its siblings", c.index, c.version)));
         }
-        self.parts[c.index as usize] = Some(c.data.to_vec());
-        if self.parts.iter().any(Option::is_none) {
+        if self.parts.contains_key(&c.index) {
             return Ok(None);
         }
-        let blob: Vec<u8> = self.parts.drain(..).flatten().flatten().collect();
+        if self.held + c.data.len() as u64 > self.total {
+            return Err(WireError::Weights(format!("chunk {} of version {} carries more than the announced {} bytes", c.index, c.version, self.total)));
+        }
+        self.held += c.data.len() as u64;
+        self.parts.insert(c.index, c.data.to_vec());
+        if self.parts.len() < self.count as usize {
+            return Ok(None);
+        }
+        self.held = 0;
+        let blob: Vec<u8> = std::mem::take(&mut self.parts).into_values().flatten().collect();
         let version = self.version.take().expect("set above");
         if blob.len() as u64 != self.total || sha256(&blob) != self.digest {
             return Err(WireError::Weights(format!("version {version}: reassembled blob fails its sha256")));
@@ -236,6 +261,19 @@ mod tests {
         let mut big = split_weights(7, &blob, 4096).remove(0);
         big.total_bytes = 1 << 40;
         assert!(a.push(big).is_err());
+    }
+
+    #[test]
+    fn headers_cannot_make_the_assembler_allocate() {
+        // Found by the `weights_assembler` fuzz target: a 6-byte chunk claiming 2³² − 1 pieces.
+        let mut a = WeightsAssembler::new(256 << 20);
+        let huge = WeightsChunk { count: u32::MAX, index: 0, total_bytes: 0, ..Default::default() };
+        assert!(a.push(huge).is_err());
+        let mut c = split_weights(1, &[1u8; 100], 10);
+        c[0].data = vec![0u8; 200].into();
+        assert!(a.push(c.remove(0)).is_err(), "a piece larger than the whole blob");
+        let mut pieces = split_weights(2, &[], 10);
+        assert_eq!(a.push(pieces.remove(0)).unwrap(), Some((2, vec![])), "the empty blob is one empty piece");
     }
 
     #[test]

@@ -36,6 +36,17 @@ pub struct ClientOptions {
     pub tls_domain: Option<String>,
 }
 
+/// Reads a bearer token from `path`: the file's content without surrounding whitespace, which
+/// must be non-empty printable ASCII (it travels in an HTTP header). Tokens live in files, not on
+/// command lines, so that `ps` does not show them.
+pub fn read_token_file(path: &std::path::Path) -> anyhow::Result<String> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the token file {}", path.display()))?;
+    let token = text.trim();
+    anyhow::ensure!(!token.is_empty(), "the token file {} is empty", path.display());
+    anyhow::ensure!(token.bytes().all(|b| b.is_ascii_graphic()), "the token in {} must be printable ASCII without spaces", path.display());
+    Ok(token.to_string())
+}
+
 /// Capped exponential back-off of clients that reconnect on their own (rollout sink, weights).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Backoff {

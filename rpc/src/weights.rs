@@ -124,14 +124,7 @@ impl WeightsService for WeightsServer {
     }
 }
 
-/// A complete, verified policy version as an actor receives it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Weights {
-    /// The incarnation of the learner that published it.
-    pub learner: u64,
-    pub version: u64,
-    pub blob: Arc<Vec<u8>>,
-}
+pub use crowdnav_proto::Weights;
 
 /// The newest weights a [`follow_weights`] task has received.
 pub type LatestWeights = watch::Receiver<Option<Weights>>;

@@ -63,11 +63,16 @@ pub struct Proc {
 
 impl Proc {
     pub fn start(args: &[&str], log: PathBuf) -> Proc {
+        Self::start_with_env(args, log, &[])
+    }
+
+    pub fn start_with_env(args: &[&str], log: PathBuf, env: &[(&str, &str)]) -> Proc {
         let out = File::create(&log).unwrap();
         let child = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
             .args(args)
             .env("CROWDNAV_DATA_DIR", data_dir())
             .env("CROWDNAV_LOG", "info")
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(out.try_clone().unwrap())
             .stderr(out)

@@ -299,14 +299,7 @@ impl WeightsBroadcaster {
     }
 }
 
-/// A complete, verified weights version.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Weights {
-    /// The incarnation of the learner that published it.
-    pub learner: u64,
-    pub version: u64,
-    pub blob: Arc<Vec<u8>>,
-}
+pub use crowdnav_proto::Weights;
 
 /// The newest complete weights an actor has received: a higher version of the same learner, or
 /// whatever a new learner incarnation (a resumed learner) publishes.
