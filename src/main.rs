@@ -66,9 +66,11 @@ enum Command {
     Router(router::Args),
     /// Learning curves of a run directory as a PNG.
     Plot(plot::Args),
-    /// Serve a run's checkpoints over gRPC until Ctrl-C, for `crowdnav checkpoint list|pull` and
-    /// `crowdnav eval --checkpoint grpc://HOST:PORT` on other machines. A learner with
-    /// `[learner] grpc_listen` serves its own checkpoints already.
+    /// Serve a run's checkpoints over gRPC until Ctrl-C.
+    ///
+    /// Other machines then list and pull them (`crowdnav checkpoint list|pull --server URL`) or
+    /// evaluate one directly (`crowdnav eval --planner policy --checkpoint grpc://HOST:PORT`). A
+    /// learner with `[learner] grpc_listen` serves its own checkpoints already.
     ///
     /// Example: crowdnav checkpoints --dir runs/local --listen 0.0.0.0:7449 --token-file token
     Checkpoints(remote::ServeArgs),
@@ -78,8 +80,10 @@ enum Command {
     /// crowdnav checkpoint pull --server http://10.0.0.5:7448 --version 120 --out ckpts
     #[command(subcommand)]
     Checkpoint(remote::CheckpointCommand),
-    /// Ask a running learner (`[learner] grpc_listen`) what it is doing: its policy version, env
-    /// steps per second, the replay queue, and each actor's version lag and rejected chunks.
+    /// Show what a running learner is doing (needs `[learner] grpc_listen`).
+    ///
+    /// Its policy version, env steps per second, the replay queue, and each actor's version lag,
+    /// accepted and rejected chunks (by reason).
     ///
     /// Example: crowdnav status --server http://127.0.0.1:7448
     Status(remote::StatusArgs),

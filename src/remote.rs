@@ -108,11 +108,13 @@ pub enum CheckpointCommand {
     List {
         #[command(flatten)]
         client: ClientArgs,
+        /// A table, or one JSON document with every file's sha256.
         #[arg(long, value_enum, default_value_t)]
         format: Format,
     },
     /// Download one checkpoint (every file's sha256 checked) and print its directory, which
     /// `crowdnav eval --planner policy --checkpoint DIR` takes.
+    #[command(disable_version_flag = true)]
     Pull {
         #[command(flatten)]
         client: ClientArgs,
@@ -187,6 +189,7 @@ pub fn checkpoint(command: CheckpointCommand) -> anyhow::Result<()> {
 pub struct StatusArgs {
     #[command(flatten)]
     client: ClientArgs,
+    /// A table, or the learner's whole status snapshot as JSON.
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }

@@ -158,6 +158,10 @@ fn every_command_has_help() {
         vec!["render", "--help"],
         vec!["bench", "env", "--help"],
         vec!["data", "fetch", "--help"],
+        vec!["checkpoints", "--help"],
+        vec!["checkpoint", "list", "--help"],
+        vec!["checkpoint", "pull", "--help"],
+        vec!["status", "--help"],
     ] {
         let out = crowdnav(&args);
         assert!(out.status.success(), "{args:?}");

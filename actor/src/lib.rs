@@ -1,7 +1,7 @@
 //! `crowdnav-actor`: one actor process. It steps a vector of environments (with the configured
 //! predictor), acts with the newest policy it has, and sends T-step rollout chunks to the learner
-//! over zenoh or gRPC (`link.rs`). New weights are reassembled in the background and applied between chunks only, so a
-//! chunk is always collected by a single policy version.
+//! over zenoh or gRPC (`link.rs`). New weights are reassembled in the background and applied
+//! between chunks only, so a chunk is always collected by a single policy version.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};

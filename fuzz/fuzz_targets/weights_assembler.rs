@@ -11,9 +11,9 @@ use libfuzzer_sys::fuzz_target;
 
 const MAX_BYTES: u64 = 1024;
 
-/// A chunk `count`: arbitrary, unless the known oversized-count allocation is masked.
+/// A chunk `count`: arbitrary (the regression input claims 2³² − 1 pieces).
 fn count(u: &mut Unstructured) -> Result<u32> {
-    if cfg!(feature = "mask-weights-count") { u.int_in_range(0..=64) } else { u.arbitrary() }
+    u.arbitrary()
 }
 
 struct Harness {

@@ -139,7 +139,7 @@ pub struct WeightsAssembler {
     /// The newest version completed: its late duplicates and anything older are dropped.
     completed: Option<u64>,
     /// Pieces received, by index: memory follows what arrived, not what a header claims.
-    parts: std::collections::BTreeMap<u32, Vec<u8>>,
+    parts: std::collections::BTreeMap<u32, prost::bytes::Bytes>,
     count: u32,
     /// Bytes held in `parts`, never above `total`.
     held: u64,
@@ -192,12 +192,15 @@ impl WeightsAssembler {
             return Err(WireError::Weights(format!("chunk {} of version {} carries more than the announced {} bytes", c.index, c.version, self.total)));
         }
         self.held += c.data.len() as u64;
-        self.parts.insert(c.index, c.data.to_vec());
+        self.parts.insert(c.index, c.data);
         if self.parts.len() < self.count as usize {
             return Ok(None);
         }
         self.held = 0;
-        let blob: Vec<u8> = std::mem::take(&mut self.parts).into_values().flatten().collect();
+        let mut blob = Vec::with_capacity(self.total as usize);
+        for piece in std::mem::take(&mut self.parts).into_values() {
+            blob.extend_from_slice(&piece);
+        }
         let version = self.version.take().expect("set above");
         if blob.len() as u64 != self.total || sha256(&blob) != self.digest {
             return Err(WireError::Weights(format!("version {version}: reassembled blob fails its sha256")));
