@@ -23,13 +23,17 @@ pub fn token(token_file: Option<&Path>) -> anyhow::Result<Option<String>> {
     Ok(std::env::var(TOKEN_ENV).ok().map(|t| t.trim().to_string()).filter(|t| !t.is_empty()))
 }
 
-/// Adds what to do about it to an error the server answered with UNAUTHENTICATED.
+/// Adds what to do about it to an error the server answered with UNAUTHENTICATED or
+/// UNIMPLEMENTED.
 fn explain(e: anyhow::Error, opts: &ClientOptions) -> anyhow::Error {
-    let refused = e.chain().any(|c| c.downcast_ref::<tonic::Status>().is_some_and(|s| s.code() == tonic::Code::Unauthenticated));
-    match (refused, opts.token.is_some()) {
-        (true, false) => e.context(format!("the server requires a bearer token: pass --token-file FILE or set {TOKEN_ENV}")),
-        (true, true) => e.context("the server refused the bearer token: check --token-file / $CROWDNAV_GRPC_TOKEN against the server's"),
-        (false, _) => e,
+    let code = e.chain().find_map(|c| c.downcast_ref::<tonic::Status>()).map(tonic::Status::code);
+    match (code, opts.token.is_some()) {
+        (Some(tonic::Code::Unauthenticated), false) => e.context(format!("the server requires a bearer token: pass --token-file FILE or set {TOKEN_ENV}")),
+        (Some(tonic::Code::Unauthenticated), true) => e.context(format!("the server refused the bearer token: check --token-file / ${TOKEN_ENV} against the server's")),
+        (Some(tonic::Code::Unimplemented), _) => {
+            e.context("the server does not offer this service (`crowdnav checkpoints` serves checkpoints only; a learner's `grpc_listen` serves them all)")
+        }
+        _ => e,
     }
 }
 

@@ -628,19 +628,8 @@ mod tests {
             steps: t_len,
             envs: b,
             slots,
-            robot: vec![],
-            spatial: vec![],
-            visible: vec![],
-            actions: vec![],
-            log_probs: vec![],
-            values: vec![],
-            rewards: vec![],
-            masks: vec![],
-            timeouts: vec![],
-            next_values: vec![],
             hidden: vec![0.0; b * pc.hidden],
-            episodes: vec![],
-            bootstrap: None,
+            ..Default::default()
         };
         let mut h = r.hidden.clone();
         let mut m = vec![1.0f32; b];

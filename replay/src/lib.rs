@@ -35,7 +35,7 @@ pub struct AdmissionConfig {
 }
 
 /// One admitted chunk, decoded into flat arrays (shapes in the proto's comments).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Rollout {
     pub actor_id: String,
     pub incarnation: u64,

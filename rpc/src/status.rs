@@ -118,35 +118,10 @@ mod tests {
         s.record_admission("crowdnav/run/rollouts/a0", &Ok(()));
         s.record_admission("grpc/127.0.0.1/rollouts/a1", &Err(Reject::Duplicate { got: 1, last: 1 }));
         s.record_admission("grpc/127.0.0.1/rollouts/a1", &Err(Reject::Duplicate { got: 1, last: 2 }));
-        let rollout = Rollout { actor_id: "a0".into(), policy_version: 4, ..test_rollout() };
+        let rollout = Rollout { actor_id: "a0".into(), policy_version: 4, ..Rollout::default() };
         s.record_batch(&[rollout], 6);
         assert_eq!(s.actors.len(), 2);
         assert_eq!((s.actors[0].accepted, s.actors[0].policy_version, s.actors[0].version_lag), (1, 4, 2));
         assert_eq!(s.actors[1].rejected.get("duplicate"), Some(&2));
-    }
-
-    fn test_rollout() -> Rollout {
-        Rollout {
-            actor_id: String::new(),
-            incarnation: 0,
-            sequence: 0,
-            policy_version: 0,
-            steps: 0,
-            envs: 0,
-            slots: 0,
-            robot: vec![],
-            spatial: vec![],
-            visible: vec![],
-            actions: vec![],
-            log_probs: vec![],
-            values: vec![],
-            rewards: vec![],
-            masks: vec![],
-            timeouts: vec![],
-            next_values: vec![],
-            hidden: vec![],
-            episodes: vec![],
-            bootstrap: None,
-        }
     }
 }
