@@ -62,6 +62,10 @@ enum Command {
     Learner(train::LearnerArgs),
     /// Run one actor process that connects to a learner or zenoh router.
     Actor(train::ActorArgs),
+    /// Run the rollout store on its own: admit the actors' chunks (the learner's checks) and
+    /// forward them to a learner with `[learner] rollouts_from = "replay"`, which then reads one
+    /// stream instead of one per actor. Runs until Ctrl-C / SIGTERM.
+    Replay(train::ReplayArgs),
     /// Run a zenoh router that the learner and actors of a multi-machine run connect to.
     Router(router::Args),
     /// Learning curves of a run directory as a PNG.
@@ -111,6 +115,7 @@ fn main() {
         Command::Train(a) => train::train(a, data),
         Command::Learner(a) => train::learner(a, data),
         Command::Actor(a) => train::actor(a, data),
+        Command::Replay(a) => train::replay(a, data),
         Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Checkpoints(a) => remote::serve(a),

@@ -249,6 +249,43 @@ pub fn learner(args: LearnerArgs, data: Option<&Path>) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[derive(clap::Args, Debug)]
+pub struct ReplayArgs {
+    /// The run's configuration (the learner's: [run], [env] for the observation width, [ppo].steps,
+    /// [learner] limits, [zenoh]).
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// The learner's (or a zenoh router's) endpoint, e.g. tcp/127.0.0.1:7447.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Endpoint to listen on for actors that connect here directly (zenoh peers do not relay for
+    /// each other: without a router, actors list this endpoint next to the learner's).
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+}
+
+pub fn replay(args: ReplayArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let (mut cfg, _) = load(&args.config)?;
+    if !args.connect.is_empty() {
+        cfg.zenoh.connect = args.connect;
+        cfg.zenoh.listen = args.listen;
+    } else if !args.listen.is_empty() {
+        cfg.zenoh.listen = args.listen;
+    }
+    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    let stats = crowdnav_learner::replay_service::run(crowdnav_learner::replay_service::ReplayRun {
+        run: cfg.run.name.clone(),
+        steps: cfg.ppo.steps,
+        policy: cfg.run.network.config(cfg.env.features_per_pedestrian()),
+        settings: cfg.learner.clone(),
+        zenoh: cfg.zenoh.clone(),
+        hmac_key: hmac_key(&cfg.run)?,
+        stop: install_stop_handler(),
+    })?;
+    println!("{}", serde_json::to_string_pretty(&stats)?);
+    Ok(())
+}
+
 pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let (mut cfg, _) = load(&args.config)?;
     if !args.connect.is_empty() {

@@ -162,6 +162,9 @@ fn every_command_has_help() {
         vec!["checkpoint", "list", "--help"],
         vec!["checkpoint", "pull", "--help"],
         vec!["status", "--help"],
+        vec!["replay", "--help"],
+        vec!["router", "--help"],
+        vec!["bench", "ingest", "--help"],
     ] {
         let out = crowdnav(&args);
         assert!(out.status.success(), "{args:?}");

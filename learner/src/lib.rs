@@ -5,8 +5,9 @@
 pub use crowdnav_checkpoint as checkpoint;
 pub mod ingest_bench;
 pub mod ppo;
+pub mod replay_service;
 pub mod run;
 
 pub use checkpoint::{Checkpoint, Counters, Manifest};
 pub use ppo::{Ppo, PpoConfig, UpdateStats};
-pub use run::{LearnerRun, LearnerSettings, RunSummary};
+pub use run::{LearnerRun, LearnerSettings, RolloutsFrom, RunSummary};

@@ -50,6 +50,18 @@ pub struct LearnerSettings {
     pub grpc_tls_cert: Option<PathBuf>,
     /// PEM private key of `grpc_tls_cert`.
     pub grpc_tls_key: Option<PathBuf>,
+    /// Where zenoh rollouts come from: `actors` (each actor's stream) or `replay` (what a
+    /// standalone `crowdnav replay` service admitted, so the learner terminates one stream).
+    pub rollouts_from: RolloutsFrom,
+}
+
+/// `[learner] rollouts_from`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RolloutsFrom {
+    #[default]
+    Actors,
+    Replay,
 }
 
 impl Default for LearnerSettings {
@@ -63,6 +75,7 @@ impl Default for LearnerSettings {
             grpc_token_file: None,
             grpc_tls_cert: None,
             grpc_tls_key: None,
+            rollouts_from: RolloutsFrom::Actors,
         }
     }
 }
@@ -111,6 +124,21 @@ impl LearnerSettings {
             config.tls = Some(ServerTls { cert_pem: cert_pem.clone(), key_pem: key_pem.clone() });
         }
         Ok(Some(config))
+    }
+}
+
+/// What the learner (and a standalone replay service) admits: the run's shapes and limits.
+pub fn admission(settings: &LearnerSettings, steps: usize, policy: &PolicyConfig, hmac_key: Option<Vec<u8>>) -> AdmissionConfig {
+    AdmissionConfig {
+        steps,
+        spatial_width: policy.spatial_width,
+        max_slots: 60,
+        hidden: policy.hidden,
+        max_chunk_bytes: settings.max_chunk_bytes,
+        max_policy_lag: settings.max_policy_lag,
+        max_envs: 4096,
+        capacity: settings.ingest_capacity.max(1),
+        hmac_key,
     }
 }
 
@@ -244,23 +272,17 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     if removed > 0 {
         tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
     }
-    let mut store = ReplayStore::new(AdmissionConfig {
-        steps: r.ppo.steps,
-        spatial_width: d,
-        max_slots: 60,
-        hidden: r.policy.hidden,
-        max_chunk_bytes: r.settings.max_chunk_bytes,
-        max_policy_lag: r.settings.max_policy_lag,
-        max_envs: 4096,
-        capacity: r.settings.ingest_capacity.max(1),
-        hmac_key: r.hmac_key.clone(),
-    });
+    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.policy, r.hmac_key.clone()));
     store.set_version(counters.version);
 
     let (session, broadcaster, subscriber) = rt.block_on(async {
         let session = crowdnav_transport::open(&r.zenoh).await?;
         let b = WeightsBroadcaster::new(&session, &keys).await?;
-        let s = crowdnav_transport::rollout_subscriber(&session, &keys, r.settings.ingest_capacity.max(1)).await?;
+        let from = match r.settings.rollouts_from {
+            RolloutsFrom::Actors => keys.all_rollouts(),
+            RolloutsFrom::Replay => keys.all_admitted(),
+        };
+        let s = crowdnav_transport::chunk_subscriber(&session, from, r.settings.ingest_capacity.max(1)).await?;
         anyhow::Ok((session, b, s))
     })?;
     // The gRPC face, when configured: the same chunks, weights and checkpoints as over zenoh,

@@ -198,6 +198,13 @@ impl Keys {
     pub fn all_rollouts(&self) -> String {
         format!("crowdnav/{}/rollouts/*", self.run)
     }
+    /// Where a standalone replay service (`crowdnav replay`) republishes the chunks it admitted.
+    pub fn admitted(&self, actor: &str) -> String {
+        format!("crowdnav/{}/admitted/{actor}", self.run)
+    }
+    pub fn all_admitted(&self) -> String {
+        format!("crowdnav/{}/admitted/*", self.run)
+    }
     pub fn weights(&self) -> String {
         format!("crowdnav/{}/weights", self.run)
     }
@@ -405,8 +412,13 @@ fn offer(tx: &tokio::sync::watch::Sender<Option<Weights>>, assembler: &Mutex<Wei
 /// Declares the publisher an actor sends its rollout chunks on (reliable, blocking on congestion:
 /// a slow learner slows the actor down instead of losing data).
 pub async fn rollout_publisher(session: &zenoh::Session, keys: &Keys, actor: &str) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    rollout_publisher_on(session, keys.rollouts(actor)).await
+}
+
+/// A reliable, blocking rollout publisher on any key (a replay service forwards on `admitted/…`).
+pub async fn rollout_publisher_on(session: &zenoh::Session, key_expr: String) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
     session
-        .declare_publisher(keys.rollouts(actor))
+        .declare_publisher(key_expr)
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(|e| anyhow::anyhow!("declare rollout publisher: {e}"))
@@ -419,8 +431,17 @@ pub async fn rollout_subscriber(
     keys: &Keys,
     capacity: usize,
 ) -> anyhow::Result<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>> {
+    chunk_subscriber(session, keys.all_rollouts(), capacity).await
+}
+
+/// A bounded FIFO subscriber on `key_expr`: the actors' rollouts, or what a replay service admitted.
+pub async fn chunk_subscriber(
+    session: &zenoh::Session,
+    key_expr: String,
+    capacity: usize,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>> {
     session
-        .declare_subscriber(keys.all_rollouts())
+        .declare_subscriber(key_expr)
         .with(zenoh::handlers::FifoChannel::new(capacity))
         .await
         .map_err(|e| anyhow::anyhow!("declare rollout subscriber: {e}"))
