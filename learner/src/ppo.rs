@@ -301,9 +301,11 @@ impl Ppo {
 
         // 1. Returns and advantages per env sequence (spec §7; V-trace for lagged chunks, §14.2).
         let mut seqs: Vec<Sequence> = Vec::new();
+        // θ_k without autodiff, for the async pre-pass (built once, only if some chunk lags).
+        let proximal_model = batch.iter().any(|r| r.policy_version < j as u64).then(|| self.model.valid());
         for r in batch {
             let lag = (j as u64).saturating_sub(r.policy_version);
-            let proximal = (lag > 0).then(|| self.proximal(r));
+            let proximal = proximal_model.as_ref().filter(|_| lag > 0).map(|m| self.proximal(m, r));
             for e in 0..r.envs {
                 stats.policy_lag_mean += lag as f64;
                 stats.policy_lag_max = stats.policy_lag_max.max(lag);
@@ -372,11 +374,10 @@ impl Ppo {
         stats
     }
 
-    /// The async pre-pass: θ_k (no autodiff) over a lagged chunk's T steps and x_T, from the
-    /// chunk's stored GRU state, with the same masks the actor used.
-    fn proximal(&self, r: &Rollout) -> Proximal {
+    /// The async pre-pass: θ_k (`model`, the learner's network without autodiff) over a lagged
+    /// chunk's T steps and x_T, from the chunk's stored GRU state, with the masks the actor used.
+    fn proximal(&self, model: &PolicyNet, r: &Rollout) -> Proximal {
         let (t_len, b, d) = (r.steps, r.envs, self.policy_cfg.spatial_width);
-        let model = self.model.valid();
         let device = Device::flex();
         let mut robot = r.robot.clone();
         let mut spatial = r.spatial.clone();
@@ -663,7 +664,7 @@ mod tests {
 
     /// What the updated network says about a chunk: its means and values at every step.
     fn outputs(ppo: &Ppo, r: &Rollout) -> Vec<f32> {
-        let mut probe = ppo.proximal(r);
+        let mut probe = ppo.proximal(&ppo.model.valid(), r);
         probe.logp.append(&mut probe.values);
         probe.logp
     }
