@@ -82,7 +82,7 @@ impl Link {
     /// Sends one encoded chunk; returns once the transport has it (gRPC: the learner acked it).
     pub(crate) async fn send(&mut self, chunk: &Bytes) -> anyhow::Result<()> {
         match self {
-            Link::Zenoh { publisher, .. } => publisher.put(chunk.to_vec()).await.map_err(|e| anyhow::anyhow!("publish rollout: {e}")),
+            Link::Zenoh { publisher, .. } => publisher.put(chunk.clone()).await.map_err(|e| anyhow::anyhow!("publish rollout: {e}")),
             Link::Grpc { sink, .. } => Ok(sink.send(chunk.clone()).await?),
         }
     }

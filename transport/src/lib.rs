@@ -262,7 +262,8 @@ pub struct WeightsBroadcaster {
     /// This learner process's incarnation, stamped on every chunk.
     incarnation: u64,
     publisher: zenoh::pubsub::Publisher<'static>,
-    latest: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// The newest version's encoded pieces; shared (not copied) with each put and query reply.
+    latest: Arc<Mutex<Vec<bytes::Bytes>>>,
     _queryable: zenoh::query::Queryable<()>,
 }
 
@@ -273,7 +274,7 @@ impl WeightsBroadcaster {
             .congestion_control(CongestionControl::Block)
             .await
             .map_err(|e| anyhow::anyhow!("declare weights publisher: {e}"))?;
-        let latest: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+        let latest: Arc<Mutex<Vec<bytes::Bytes>>> = Arc::default();
         let answer = latest.clone();
         let key = keys.latest_weights();
         let reply_key = key.clone();
@@ -294,9 +295,9 @@ impl WeightsBroadcaster {
 
     /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
     pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<()> {
-        let chunks: Vec<Vec<u8>> = split_weights(version, blob, WEIGHT_CHUNK_BYTES)
+        let chunks: Vec<bytes::Bytes> = split_weights(version, blob, WEIGHT_CHUNK_BYTES)
             .into_iter()
-            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c }.encode_to_vec())
+            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c }.encode_to_vec().into())
             .collect();
         *self.latest.lock().expect("weights lock") = chunks.clone();
         for c in chunks {
