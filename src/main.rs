@@ -13,6 +13,7 @@ mod render;
 mod router;
 mod scenarios;
 mod train;
+mod validate;
 
 use std::path::PathBuf;
 
@@ -70,6 +71,11 @@ enum Command {
     Router(router::Args),
     /// Learning curves of a run directory as a PNG.
     Plot(plot::Args),
+    /// Evaluate each checkpoint of a run on the validation split (deterministic policy) and
+    /// append the rates to RUN_DIR/validation.jsonl, which `crowdnav plot` draws.
+    ///
+    /// Example: crowdnav validate runs/local --follow   (alongside a running `crowdnav train`)
+    Validate(validate::Args),
     /// Serve a run's checkpoints over gRPC until Ctrl-C.
     ///
     /// Other machines then list and pull them (`crowdnav checkpoint list|pull --server URL`) or
@@ -118,6 +124,7 @@ fn main() {
         Command::Replay(a) => train::replay(a, data),
         Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Validate(a) => validate::run(a, data),
         Command::Checkpoints(a) => remote::serve(a),
         Command::Checkpoint(c) => remote::checkpoint(c),
         Command::Status(a) => remote::status(a),

@@ -1,5 +1,6 @@
 //! `crowdnav plot RUN_DIR`: learning curves from `metrics.jsonl` as one PNG (episode outcome
-//! rates, mean return, policy and value losses against env steps).
+//! rates, mean return, policy and value losses against env steps), with the validation success
+//! rate of `crowdnav validate` (`validation.jsonl`) when there is one.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -51,11 +52,14 @@ fn read(path: &Path) -> anyhow::Result<Curves> {
 const W: u32 = 1000;
 const H: u32 = 720;
 
+/// One curve: name, x (env steps), y, colour.
+type Series<'a> = (&'a str, &'a [f64], &'a [f64], Rgb);
+
 /// Draws one panel with its series into the rectangle `(x, y, w, h)`.
-fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, xs: &[f64], series: &[(&str, &[f64], Rgb)]) {
+fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, series: &[Series]) {
     let (x0, y0, w, h) = rect;
     let finite = |v: &&f64| v.is_finite();
-    let ys: Vec<f64> = series.iter().flat_map(|(_, s, _)| s.iter().filter(finite).copied()).collect();
+    let ys: Vec<f64> = series.iter().flat_map(|(_, _, s, _)| s.iter().filter(finite).copied()).collect();
     let (mut lo, mut hi) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     if !lo.is_finite() {
         (lo, hi) = (0.0, 1.0);
@@ -63,7 +67,9 @@ fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, xs: &[f64], s
     if hi - lo < 1e-9 {
         hi = lo + 1.0;
     }
-    let (xl, xh) = (xs.first().copied().unwrap_or(0.0), xs.last().copied().unwrap_or(1.0).max(xs[0] + 1.0));
+    let all_x = series.iter().flat_map(|(_, xs, _, _)| xs.iter().copied());
+    let (xl, xh) = all_x.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    let (xl, xh) = if xl.is_finite() { (xl, xh.max(xl + 1.0)) } else { (0.0, 1.0) };
     let (px0, py0, pw, ph) = (x0 + 70.0, y0 + 30.0, w - 90.0, h - 60.0);
     cv.fill_rect(px0, py0, pw, 1.0, GRID);
     cv.fill_rect(px0, py0 + ph, pw, 1.0, INK);
@@ -75,7 +81,7 @@ fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, xs: &[f64], s
     let right = format!("{xh:.0} env steps");
     cv.text((px0 + pw) as i32 - 8 * right.len() as i32, (py0 + ph) as i32 + 8, &right, 1, INK);
     let mut lx = px0 as i32 + 10;
-    for (name, s, c) in series {
+    for (name, xs, s, c) in series {
         let pts: Vec<(f32, f32)> = xs
             .iter()
             .zip(s.iter())
@@ -93,17 +99,24 @@ fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, xs: &[f64], s
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let c = read(&args.run_dir.join("metrics.jsonl"))?;
+    let val = crate::validate::read_rows(&args.run_dir)?;
+    let val_x: Vec<f64> = val.iter().map(|r| r.env_steps as f64).collect();
+    let val_success: Vec<f64> = val.iter().map(|r| r.success_rate).collect();
     let mut cv = Canvas { pm: Pixmap::new(W, H).expect("non-zero size"), k: 1.0 };
     cv.pm.fill(Color::WHITE);
     let (hw, hh) = (W as f32 / 2.0, H as f32 / 2.0);
-    panel(&mut cv, (0.0, 0.0, hw, hh), "episode outcomes (last 100)", &c.steps, &[
-        ("success", &c.success, GOAL),
-        ("collision", &c.collision, ALERT),
-        ("timeout", &c.timeout, WARN),
-    ]);
-    panel(&mut cv, (hw, 0.0, hw, hh), "mean episode return", &c.steps, &[("return", &c.ret, SIGMA)]);
-    panel(&mut cv, (0.0, hh, hw, hh), "policy loss", &c.steps, &[("L_pi", &c.policy_loss, PLAN)]);
-    panel(&mut cv, (hw, hh, hw, hh), "value loss", &c.steps, &[("L_V", &c.value_loss, INK)]);
+    let mut outcomes: Vec<Series> = vec![
+        ("success", &c.steps, &c.success, GOAL),
+        ("collision", &c.steps, &c.collision, ALERT),
+        ("timeout", &c.steps, &c.timeout, WARN),
+    ];
+    if !val.is_empty() {
+        outcomes.push(("validation success", &val_x, &val_success, INK));
+    }
+    panel(&mut cv, (0.0, 0.0, hw, hh), "episode outcomes (last 100)", &outcomes);
+    panel(&mut cv, (hw, 0.0, hw, hh), "mean episode return", &[("return", &c.steps, &c.ret, SIGMA)]);
+    panel(&mut cv, (0.0, hh, hw, hh), "policy loss", &[("L_pi", &c.steps, &c.policy_loss, PLAN)]);
+    panel(&mut cv, (hw, hh, hw, hh), "value loss", &[("L_V", &c.steps, &c.value_loss, INK)]);
     let out = args.out.unwrap_or_else(|| args.run_dir.join("learning_curves.png"));
     let png = cv.pm.encode_png().context("PNG encoding failed")?;
     write_atomic(&out, |f| Ok(f.write_all(&png)?))?;

@@ -13,7 +13,7 @@ use crate::fast::FastNet;
 use crate::grid::Inside;
 use crate::metrics::Metrics;
 use crate::rollout::DropoutMode;
-use crate::train::{LossKind, OptimizerKind, TrainConfig};
+use crate::train::{LossKind, LrSchedule, OptimizerKind, TrainConfig};
 use crate::weights::{Params, Pretrained};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -50,6 +50,14 @@ pub struct TrainArgs {
     pub lr: f64,
     #[arg(long, value_enum, default_value_t = OptimizerKind::Rmsprop)]
     pub optimizer: OptimizerKind,
+    /// `constant` is the authors'; `cosine` anneals from `--lr` to `--lr-min` over the epochs.
+    #[arg(long, value_enum, default_value_t = LrSchedule::Constant)]
+    pub lr_schedule: LrSchedule,
+    #[arg(long, default_value_t = 1e-5)]
+    pub lr_min: f64,
+    /// Fine-tune: start from these weights (safetensors) instead of a fresh initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// Data directory holding hbs.csv: not a flag of its own, the front end's global `--data`
     /// (see [`PredictorCommand::with_data_dir`]); None uses the usual lookup.
     #[arg(skip)]
@@ -162,7 +170,7 @@ fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         set.validation.len(),
         set.train_full.len()
     );
-    let cfg = TrainConfig { loss: a.loss, epochs: a.epochs, batch: 10, lr: a.lr, optimizer: a.optimizer, seed: a.seed, out: a.out, resume: a.resume };
+    let cfg = TrainConfig { loss: a.loss, epochs: a.epochs, batch: 10, lr: a.lr, lr_schedule: a.lr_schedule, lr_min: a.lr_min, optimizer: a.optimizer, init: a.init, seed: a.seed, out: a.out, resume: a.resume };
     let n_batches = set.train.len() / cfg.batch;
     let bar = ProgressBar::new((cfg.epochs * n_batches) as u64);
     bar.set_style(

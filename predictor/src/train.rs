@@ -3,7 +3,8 @@
 //! detached values, vehicles at world positions — the clean variant of §5.4), loss over all 11
 //! steps, batches of 10 windows (one optimiser step each, the 10 windows stepped together as
 //! independent rows, which equals the authors' per-window gradient accumulation), RMSprop
-//! lr 1e-3, α 0.99, ε 1e-8, no momentum, no clipping, no schedule.
+//! lr 1e-3, α 0.99, ε 1e-8, no momentum, no clipping, no schedule. Ours, behind options:
+//! a cosine-annealed rate (`--lr-schedule cosine`) and fine-tuning from given weights (`--init`).
 //!
 //! Unlike the authors, the checkpoint is selected on our validation split (see [`crate::data`]):
 //! after every epoch the fast path evaluates validation ADE (dropout on, fixed seed, the way the
@@ -49,13 +50,43 @@ pub enum OptimizerKind {
     Adam,
 }
 
+/// Learning rate over the epochs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// The authors' constant rate (spec §5.2).
+    Constant,
+    /// Cosine annealing from `lr` at epoch 0 to `lr_min` at the last epoch (ours: a constant
+    /// RMSprop rate of 1e-3 keeps the weights wandering, so the last epochs are no better than
+    /// the middle ones).
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The rate for `epoch` of a run of `epochs`.
+    pub fn lr(self, lr: f64, lr_min: f64, epoch: usize, epochs: usize) -> f64 {
+        match self {
+            LrSchedule::Constant => lr,
+            LrSchedule::Cosine => {
+                let progress = if epochs <= 1 { 1.0 } else { epoch as f64 / (epochs - 1) as f64 };
+                lr_min + 0.5 * (lr - lr_min) * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct TrainConfig {
     pub loss: LossKind,
     pub epochs: usize,
     pub batch: usize,
     pub lr: f64,
+    pub lr_schedule: LrSchedule,
+    /// The final rate of the cosine schedule.
+    pub lr_min: f64,
     pub optimizer: OptimizerKind,
+    /// Start from these weights instead of a fresh initialisation (fine-tuning); ignored on resume.
+    pub init: Option<PathBuf>,
     pub seed: u64,
     /// Best-on-validation weights (PyTorch-named safetensors).
     pub out: PathBuf,
@@ -86,6 +117,9 @@ pub struct EpochRecord {
     pub val_fde: f64,
     pub val_nll: f64,
     pub seconds: f64,
+    /// The learning rate of this epoch.
+    #[serde(default)]
+    pub lr: f64,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -251,11 +285,15 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
         tracing::info!("resumed at epoch {} (best so far: {:?} at {:?})", state.next_epoch, state.best_val_ade, state.best_epoch);
     } else {
         device.seed(cfg.seed);
-        model = PcgConfig::new().init(&device);
+        model = match &cfg.init {
+            Some(path) => PcgModel::load_safetensors(path, &device)?,
+            None => PcgConfig::new().init(&device),
+        };
     }
     let n_batches = train_windows.len() / cfg.batch;
     for epoch in state.next_epoch..cfg.epochs {
         let t0 = Instant::now();
+        let lr = cfg.lr_schedule.lr(cfg.lr, cfg.lr_min, epoch, cfg.epochs);
         let mut rng = ChaCha8Rng::seed_from_u64(crate::rollout::splitmix(cfg.seed ^ (epoch as u64).wrapping_mul(0x1000_0001)));
         let mut order: Vec<usize> = (0..train_windows.len()).collect();
         order.shuffle(&mut rng);
@@ -267,14 +305,14 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
             let loss = batch_loss(&model, &ws, &ps, cfg.loss, cfg.batch, &mut rng, &device);
             let value = loss.clone().into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
             let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(cfg.lr, model, grads);
+            model = optim.step(lr, model, grads);
             sum += value;
             on_batch(epoch, b, n_batches, value);
         }
         let params = model.valid().to_params();
         let net = FastNet::new(&params);
         let m = evaluate(&net, &val_windows, Dropout::On { seed: 0x7A1 }, 1, Inside::Skip).single;
-        let rec = EpochRecord { epoch, train_loss: sum / n_batches as f64, val_ade: m.ade, val_fde: m.fde, val_nll: m.nll.mean, seconds: t0.elapsed().as_secs_f64() };
+        let rec = EpochRecord { epoch, train_loss: sum / n_batches as f64, val_ade: m.ade, val_fde: m.fde, val_nll: m.nll.mean, seconds: t0.elapsed().as_secs_f64(), lr };
         let best = state.best_val_ade.is_none_or(|b| m.ade < b);
         if best {
             state.best_val_ade = Some(m.ade);
@@ -316,9 +354,25 @@ fn load_model_checkpoint(path: &Path, device: &Device) -> anyhow::Result<PcgMode
 /// The loss curve as CSV and PNG.
 pub fn write_curve(history: &[EpochRecord], csv: &Path, png: &Path) -> anyhow::Result<()> {
     let mut f = std::fs::File::create(csv)?;
-    writeln!(f, "epoch,train_loss,val_ade,val_fde,val_nll,seconds")?;
+    writeln!(f, "epoch,train_loss,val_ade,val_fde,val_nll,seconds,lr")?;
     for r in history {
-        writeln!(f, "{},{:.6},{:.6},{:.6},{:.6},{:.2}", r.epoch, r.train_loss, r.val_ade, r.val_fde, r.val_nll, r.seconds)?;
+        writeln!(f, "{},{:.6},{:.6},{:.6},{:.6},{:.2},{:e}", r.epoch, r.train_loss, r.val_ade, r.val_fde, r.val_nll, r.seconds, r.lr)?;
     }
     crate::plot::loss_png(history, png)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LrSchedule;
+
+    #[test]
+    fn cosine_schedule_runs_from_lr_to_lr_min() {
+        let s = LrSchedule::Cosine;
+        assert_eq!(s.lr(1e-3, 1e-5, 0, 40), 1e-3);
+        assert!((s.lr(1e-3, 1e-5, 39, 40) - 1e-5).abs() < 1e-12);
+        let mid = s.lr(1e-3, 1e-5, 20, 41);
+        assert!((mid - (1e-3 + 1e-5) / 2.0).abs() < 1e-12, "{mid}");
+        assert!((1..40).all(|e| s.lr(1e-3, 1e-5, e, 40) < s.lr(1e-3, 1e-5, e - 1, 40)));
+        assert_eq!(LrSchedule::Constant.lr(1e-3, 1e-5, 39, 40), 1e-3);
+    }
 }

@@ -1,0 +1,135 @@
+//! `crowdnav validate RUN_DIR`: the deterministic policy of every checkpoint of a run on a
+//! held-out split, one JSON line per checkpoint in `RUN_DIR/validation.jsonl` (what `crowdnav plot`
+//! draws next to the training outcomes). Training episodes use the stochastic policy on the train
+//! scenarios; this is the number to select a checkpoint by.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::Context;
+use crowdnav_env::{MetricOptions, Summary};
+use crowdnav_predictor::DropoutMode;
+
+use crate::eval::{Built, PlannerArg, PlannerArgs};
+use crate::output::Format;
+use crate::scenarios::SplitArg;
+
+/// The file the rows go to, inside the run directory.
+pub const FILE: &str = "validation.jsonl";
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A run directory (holding checkpoints/).
+    run_dir: PathBuf,
+    /// The split to evaluate on (not the test split: that is for the final report).
+    #[arg(long, value_enum, default_value_t = SplitArg::Validation)]
+    split: SplitArg,
+    /// Evaluate only every K-th checkpoint (by version order), plus the newest.
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    every: usize,
+    /// Keep watching for new checkpoints (every 15 s) until Ctrl-C.
+    #[arg(long)]
+    follow: bool,
+    /// Also print each row: a table line, or the JSON object.
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+}
+
+/// One row of `validation.jsonl`.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct Row {
+    pub version: u64,
+    pub env_steps: u64,
+    pub split: String,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    pub timeout_rate: f64,
+    pub nav_time_s: f64,
+    pub intrusion_ratio_pct: f64,
+}
+
+/// The rows already in `RUN_DIR/validation.jsonl` (none if it does not exist).
+pub fn read_rows(run_dir: &Path) -> anyhow::Result<Vec<Row>> {
+    let path = run_dir.join(FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not a validation row", path.display(), i + 1)))
+        .collect()
+}
+
+fn evaluate(dir: &Path, split: SplitArg, data: Option<&Path>) -> anyhow::Result<Summary> {
+    let args = PlannerArgs {
+        planner: PlannerArg::Policy,
+        speed_fraction: 0.8,
+        prediction: None,
+        predictor: None,
+        dropout: DropoutMode::On,
+        config: None,
+        checkpoint: Some(dir.to_path_buf()),
+    };
+    let Built { mut env, mut planner, .. } = args.build(data, split)?;
+    let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| {});
+    Ok(Summary::new("policy", split.name(), &records, env.config().time_step, MetricOptions::default()))
+}
+
+/// Evaluates the checkpoints not yet in the file; returns how many it added.
+fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
+    let done: std::collections::HashSet<(u64, String)> = read_rows(&args.run_dir)?.into_iter().map(|r| (r.version, r.split)).collect();
+    let all = crowdnav_checkpoint::list(&args.run_dir.join("checkpoints"))?;
+    let n = all.len();
+    let every = args.every.max(1);
+    let mut added = 0;
+    for (k, (dir, manifest)) in all.into_iter().enumerate() {
+        let version = manifest.counters.version;
+        if (k % every != 0 && k + 1 != n) || done.contains(&(version, args.split.name().to_string())) {
+            continue;
+        }
+        let s = evaluate(&dir, args.split, data).with_context(|| format!("evaluating {}", dir.display()))?;
+        let row = Row {
+            version,
+            env_steps: manifest.counters.env_steps,
+            split: s.split.clone(),
+            episodes: s.episodes,
+            success_rate: s.success_rate,
+            collision_rate: s.collision_rate,
+            timeout_rate: s.timeout_rate,
+            nav_time_s: s.nav_time_s.mean,
+            intrusion_ratio_pct: s.intrusion_ratio_pct.mean,
+        };
+        let line = serde_json::to_string(&row)?;
+        let path = args.run_dir.join(FILE);
+        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        writeln!(f, "{line}")?;
+        match args.format {
+            Format::Json => println!("{line}"),
+            Format::Table => println!(
+                "version {:>6}  env steps {:>9}  {} success {:.2} collision {:.2} timeout {:.2}",
+                row.version, row.env_steps, row.split, row.success_rate, row.collision_rate, row.timeout_rate
+            ),
+        }
+        added += 1;
+    }
+    Ok(added)
+}
+
+pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
+    anyhow::ensure!(args.run_dir.is_dir(), "{}: not a run directory", args.run_dir.display());
+    loop {
+        let added = pass(&args, data)?;
+        if !args.follow {
+            if added == 0 {
+                eprintln!("nothing new to evaluate in {}", args.run_dir.display());
+            }
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_secs(15));
+    }
+}
