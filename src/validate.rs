@@ -46,8 +46,9 @@ pub struct Row {
     pub success_rate: f64,
     pub collision_rate: f64,
     pub timeout_rate: f64,
-    pub nav_time_s: f64,
-    pub intrusion_ratio_pct: f64,
+    /// Mean over successful episodes: none without one.
+    pub nav_time_s: Option<f64>,
+    pub intrusion_ratio_pct: Option<f64>,
 }
 
 /// The rows already in `RUN_DIR/validation.jsonl` (none if it does not exist).
@@ -101,8 +102,8 @@ fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
             success_rate: s.success_rate,
             collision_rate: s.collision_rate,
             timeout_rate: s.timeout_rate,
-            nav_time_s: s.nav_time_s.mean,
-            intrusion_ratio_pct: s.intrusion_ratio_pct.mean,
+            nav_time_s: Some(s.nav_time_s.mean).filter(|v| v.is_finite()),
+            intrusion_ratio_pct: Some(s.intrusion_ratio_pct.mean).filter(|v| v.is_finite()),
         };
         let line = serde_json::to_string(&row)?;
         let path = args.run_dir.join(FILE);

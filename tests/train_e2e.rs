@@ -84,6 +84,32 @@ fn two_actors_train_checkpoint_and_resume() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no checkpoint there"));
 
+    // `validate` evaluates every checkpoint once (the newest gives what `eval` gave), and a
+    // second pass finds nothing new.
+    let validate = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+            .args(["validate", "--every", "2", "--format", "json"])
+            .arg(&run)
+            .env("CROWDNAV_DATA_DIR", data_dir())
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    validate();
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(run.join("validation.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // Checkpoints 2, 3, 4, 5: every second one by version order (2, 4) plus the newest.
+    assert_eq!(rows.iter().map(|r| r["version"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 4, 5]);
+    assert_eq!(rows[2]["env_steps"], 160);
+    assert_eq!(rows[2]["episodes"], 48);
+    assert_eq!(rows[2]["success_rate"], s["success_rate"]);
+    assert_eq!(rows[2]["collision_rate"], s["collision_rate"]);
+    validate();
+    assert_eq!(std::fs::read_to_string(run.join("validation.jsonl")).unwrap().lines().count(), 3);
+
     // The learning curves render.
     let out = Command::new(env!("CARGO_BIN_EXE_crowdnav")).arg("plot").arg(&run).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

@@ -53,6 +53,9 @@ pub struct PpoConfig {
     pub behaviour_weight_max: f32,
     /// Async mode: the policy-gradient advantage of lagged chunks.
     pub pg_advantage: PgAdvantage,
+    /// Initial log σ of the action distribution (the authors': 0, σ = 1). A smaller σ spends
+    /// fewer early episodes on the heading-change penalty −200·r², which σ = 1 pays on most steps.
+    pub log_std_init: f32,
 }
 
 /// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
@@ -90,6 +93,7 @@ impl Default for PpoConfig {
             vtrace_c_bar: 1.0,
             behaviour_weight_max: 1.0,
             pg_advantage: PgAdvantage::Gae,
+            log_std_init: 0.0,
         }
     }
 }
@@ -113,6 +117,9 @@ impl PpoConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(f, format!("{v}, must be a positive number"));
             }
+        }
+        if !self.log_std_init.is_finite() {
+            return bad("log_std_init", format!("{}, must be a finite number", self.log_std_init));
         }
         Ok(())
     }
@@ -281,7 +288,7 @@ pub struct Ppo {
 impl Ppo {
     /// A fresh network (seeded init) on the autodiff device.
     pub fn new(cfg: PpoConfig, policy_cfg: PolicyConfig, seed: u64, device: Device) -> Ppo {
-        let model = policy_cfg.init(seed, &device);
+        let model = policy_cfg.clone().with_log_std_init(cfg.log_std_init).init(seed, &device);
         Self::with_model(cfg, policy_cfg, model, seed, device)
     }
 
@@ -711,5 +718,22 @@ mod tests {
         let current: Vec<Rollout> = batch.iter().map(|r| Rollout { policy_version: 5, ..r.clone() }).collect();
         let p = plain.update(&current, 5);
         assert!((p.value_loss - s.value_loss).abs() > 1e-6, "V-trace targets differ from the behaviour's GAE");
+    }
+
+    #[test]
+    fn log_std_init_sets_the_initial_sigma_and_nothing_else() {
+        let pc = PolicyConfig::fast(2);
+        let dev = Device::flex().autodiff();
+        let ls = |p: &Ppo| p.model.log_std().into_data().try_into_vec::<f32>().unwrap();
+        let paper = Ppo::new(PpoConfig::default(), pc.clone(), 3, dev.clone());
+        let narrow = Ppo::new(PpoConfig { log_std_init: -1.0, ..PpoConfig::default() }, pc.clone(), 3, dev);
+        assert_eq!(ls(&paper), vec![0.0, 0.0]);
+        assert_eq!(ls(&narrow), vec![-1.0, -1.0]);
+        // The same seed gives the same weights otherwise: the means agree.
+        let r = collected(&paper.model.valid(), &pc, 0, 1);
+        let (a, b) = (paper.proximal(&paper.model.valid(), &r), narrow.proximal(&narrow.model.valid(), &r));
+        assert_eq!(a.values, b.values);
+        assert_ne!(a.logp, b.logp);
+        assert!(PpoConfig { log_std_init: f32::NAN, ..PpoConfig::default() }.validate().is_err());
     }
 }

@@ -45,6 +45,9 @@ pub struct PolicyConfig {
     /// Action dimensions (v, Δθ).
     #[config(default = 2)]
     pub action_dim: usize,
+    /// Initial log σ of the free log-std (the authors': 0, σ = 1). Only the fresh init reads it.
+    #[config(default = 0.0)]
+    pub log_std_init: f32,
 }
 
 /// Parameters of the dead `human_node_final_linear` (256 → 2) that the PyTorch state dict holds but

@@ -230,7 +230,7 @@ impl PolicyConfig {
             critic_2,
             critic_linear,
             fc_mean,
-            log_std: param1(vec![0.0; self.action_dim], device),
+            log_std: param1(vec![self.log_std_init; self.action_dim], device),
             rh_score_scale: self.rh_score_scale(),
             hidden: self.hidden,
         }
