@@ -353,7 +353,7 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
 
     let mut env = cfg.env.clone();
     crate::train::predictor_for(&mut env, &cfg.run, data)?;
-    let policy = cfg.run.network.config(env.features_per_pedestrian());
+    let policy = cfg.run.policy_config(env.features_per_pedestrian());
     // HBS averages (design doc): 7.6 present, 4.1 visible pedestrians per step.
     let flops_acting = policy.flops_per_step(&[4]) as f64;
     let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };

@@ -5,6 +5,8 @@
 
 use std::path::Path;
 
+use anyhow::Context;
+
 use burn::tensor::Device;
 use crowdnav_env::{Action, CrowdEnv, Planner};
 use crowdnav_policy::{ObsBatch, PolicyNet};
@@ -24,7 +26,9 @@ impl PolicyPlanner {
     pub fn load(path: &Path) -> anyhow::Result<PolicyPlanner> {
         let c = crowdnav_learner::checkpoint::load(path)?;
         let network = Network::parse(&c.manifest.network)?;
-        let policy = network.config(c.manifest.spatial_width);
+        // The training config fixes what the network reads (`[run] robot_input`).
+        let trained: crate::config::Config = toml::from_str(&c.manifest.config_toml).with_context(|| format!("{}: its training config", c.dir.display()))?;
+        let policy = crate::train::RunSettings { network, ..trained.run }.policy_config(c.manifest.spatial_width);
         let device = Device::flex();
         let model = crowdnav_policy::from_bytes(&policy, &c.model, &device)?;
         Ok(PolicyPlanner {

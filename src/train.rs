@@ -52,6 +52,17 @@ impl Network {
     }
 }
 
+/// What the policy's robot embedding reads (see `PolicyConfig::goal_relative_robot`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RobotInput {
+    /// The authors' `[vx, vy, px, py, r, gx, gy, v_pref, θ]` in absolute world coordinates.
+    #[default]
+    World,
+    /// Ours: the goal relative to the AV, the heading as cos/sin, the goal distance.
+    GoalRelative,
+}
+
 /// The `[run]` section: what one training run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -72,6 +83,15 @@ pub struct RunSettings {
     /// A file holding the run's shared key: actors sign rollout chunks (HMAC-SHA256) and the
     /// learner rejects unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
     pub hmac_key_file: Option<PathBuf>,
+    /// The policy's robot input: `world` (the authors') or `goal-relative` (ours).
+    pub robot_input: RobotInput,
+}
+
+impl RunSettings {
+    /// The policy network of this run for `spatial_width` features per pedestrian.
+    pub fn policy_config(&self, spatial_width: usize) -> PolicyConfig {
+        self.network.config(spatial_width).with_goal_relative_robot(self.robot_input == RobotInput::GoalRelative)
+    }
 }
 
 impl Default for RunSettings {
@@ -85,6 +105,7 @@ impl Default for RunSettings {
             predictor: None,
             predictor_dropout: crowdnav_predictor::DropoutMode::On,
             hmac_key_file: None,
+            robot_input: RobotInput::World,
         }
     }
 }
@@ -216,7 +237,7 @@ fn resolve_listen(endpoints: &mut [String]) -> anyhow::Result<()> {
 }
 
 fn learner_run(cfg: &Config, toml_text: String, run_dir: PathBuf, steps: Option<u64>, resume: bool, batch_envs: usize, progress: bool, stop: Arc<AtomicBool>) -> anyhow::Result<crowdnav_learner::RunSummary> {
-    let policy = cfg.run.network.config(cfg.env.features_per_pedestrian());
+    let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
     crowdnav_learner::run::run(crowdnav_learner::LearnerRun {
         run: cfg.run.name.clone(),
         run_dir,
@@ -276,7 +297,7 @@ pub fn replay(args: ReplayArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let stats = crowdnav_learner::replay_service::run(crowdnav_learner::replay_service::ReplayRun {
         run: cfg.run.name.clone(),
         steps: cfg.ppo.steps,
-        policy: cfg.run.network.config(cfg.env.features_per_pedestrian()),
+        policy: cfg.run.policy_config(cfg.env.features_per_pedestrian()),
         settings: cfg.learner.clone(),
         zenoh: cfg.zenoh.clone(),
         hmac_key: hmac_key(&cfg.run)?,
@@ -307,7 +328,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let predictor = predictor_for(&mut cfg.env, &cfg.run, data)?;
     let set = load_scenarios(data, &cfg.env)?;
     let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
-    let policy = cfg.run.network.config(cfg.env.features_per_pedestrian());
+    let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
     crowdnav_actor::run(crowdnav_actor::ActorRun {
         actor_id: args.actor_id,
         run: cfg.run.name.clone(),

@@ -48,6 +48,12 @@ pub struct PolicyConfig {
     /// Initial log σ of the free log-std (the authors': 0, σ = 1). Only the fresh init reads it.
     #[config(default = 0.0)]
     pub log_std_init: f32,
+    /// Ours (off = the authors'): R1 reads `[vx, vy, gx−px, gy−py, r, cos θ, sin θ, v_pref,
+    /// |g−p|/10]` instead of `[vx, vy, px, py, r, gx, gy, v_pref, θ]`. Absolute HBS coordinates
+    /// (x ∈ [15, 95]) and a raw θ ∈ [0, 2π) make the direction to the goal a non-linear function
+    /// the network must learn first; world axes are kept, as the pedestrian rows use them.
+    #[config(default = false)]
+    pub goal_relative_robot: bool,
 }
 
 /// Parameters of the dead `human_node_final_linear` (256 → 2) that the PyTorch state dict holds but

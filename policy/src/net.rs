@@ -126,6 +126,21 @@ pub struct PolicyNet {
     /// tensor size, so packed batches give the same numbers.
     pub rh_score_scale: f32,
     pub hidden: usize,
+    /// See [`PolicyConfig::goal_relative_robot`].
+    pub goal_relative_robot: bool,
+}
+
+/// `[vx, vy, px, py, r, gx, gy, v_pref, θ]` rows → `[vx, vy, gx−px, gy−py, r, cos θ, sin θ,
+/// v_pref, |g−p|/10]` (see [`PolicyConfig::goal_relative_robot`]).
+pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
+    robot
+        .chunks_exact(9)
+        .flat_map(|u| {
+            let [vx, vy, px, py, r, gx, gy, v_pref, theta] = u.try_into().expect("rows of 9");
+            let (dx, dy) = (gx - px, gy - py);
+            [vx, vy, dx, dy, r, theta.cos(), theta.sin(), v_pref, (dx * dx + dy * dy).sqrt() / 10.0]
+        })
+        .collect()
 }
 
 /// Outputs of a batched forward over `rows` observations.
@@ -232,6 +247,7 @@ impl PolicyConfig {
             fc_mean,
             log_std: param1(vec![self.log_std_init; self.action_dim], device),
             rh_score_scale: self.rh_score_scale(),
+            goal_relative_robot: self.goal_relative_robot,
             hidden: self.hidden,
         }
     }
@@ -345,7 +361,8 @@ impl PolicyNet {
     /// GRU input `[rows, 2·gru_embed]` = cat(ReLU(G1(r)), ReLU(G2(c))) (spec §4.2 items 1–6).
     fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool) -> Tensor<2> {
         let b = obs.batch;
-        let r = relu(self.robot_linear.forward(tensor2(obs.robot.clone(), [b, 9], device)));
+        let robot = if self.goal_relative_robot { goal_relative(&obs.robot) } else { obs.robot.clone() };
+        let r = relu(self.robot_linear.forward(tensor2(robot, [b, 9], device)));
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);
         let (s, d) = (obs.slots, obs.width);

@@ -379,3 +379,28 @@ fn observations_batch_packed() {
     assert_eq!(&batch.spatial[..6], &[30.0; 6]);
     assert_eq!(&batch.spatial[6..], &[5.0, -1.0, 6.0, -1.0, 7.0, -1.0]);
 }
+
+#[test]
+fn goal_relative_robot_input_sees_only_the_goal_offset() {
+    // [vx, vy, px, py, r, gx, gy, v_pref, θ]
+    let row = [1.0f32, -0.5, 40.0, 20.0, 1.0, 43.0, 24.0, 4.1667, std::f32::consts::FRAC_PI_2];
+    let enc = goal_relative(&row);
+    let want = [1.0, -0.5, 3.0, 4.0, 1.0, 0.0, 1.0, 4.1667, 0.5];
+    assert!(enc.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6), "{enc:?}");
+
+    // Moving AV and goal together changes nothing for the goal-relative network, and something
+    // for the authors' absolute input (pedestrian rows are relative in both).
+    let obs = |shift: f32| {
+        let mut r = row;
+        for k in [2, 3, 5, 6] {
+            r[k] += shift;
+        }
+        ObsBatch::new(r.to_vec(), vec![2.0, 1.0, 30.0, 30.0], vec![1], 2, 2)
+    };
+    let hidden = vec![0.0; 128];
+    for (relative, invariant) in [(true, true), (false, false)] {
+        let net = PolicyConfig::fast(2).with_goal_relative_robot(relative).init(5, &dev());
+        let (a, b) = (net.act(&obs(0.0), &hidden, &[1.0], &dev()), net.act(&obs(25.0), &hidden, &[1.0], &dev()));
+        assert_eq!(a.mean == b.mean && a.value == b.value, invariant, "goal_relative_robot = {relative}");
+    }
+}
