@@ -27,3 +27,15 @@ fn crowdnav_uaw_pcg_keeps_its_table_ii_numbers() {
     assert!(e.nll.mean < 0.537, "ensemble NLL {} (the paper's 0.537)", e.nll.mean);
     assert!(e.desv[1].abs() <= 0.09 && e.desv[2].abs() <= 0.09, "ΔESV {:?}", e.desv);
 }
+
+#[test]
+fn crowdnav_pcg_is_the_uncertainty_unaware_model() {
+    let path = Pretrained::CrowdnavPcg.path(&data_dir());
+    assert_eq!(metadata_flag(&path, "uncertainty_aware"), Some(false));
+    let set = windows();
+    let r = eval::evaluate(&FastNet::new(&params(Pretrained::CrowdnavPcg)), &set.split(WindowSplit::Test), Dropout::On { seed: 7 }, 2, Inside::Skip);
+    let ade = r.passes.iter().map(|m| m.ade).sum::<f64>() / 2.0;
+    // README: one pass ADE 0.463; NLL-only training leaves it overconfident (negative ΔESV).
+    assert!(ade < 0.48, "single-pass ADE {ade}");
+    assert!(r.single.desv.iter().all(|&d| d < 0.0), "ΔESV {:?}", r.single.desv);
+}
