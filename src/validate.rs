@@ -25,7 +25,7 @@ pub struct Args {
     /// The split to evaluate on (not the test split: that is for the final report).
     #[arg(long, value_enum, default_value_t = SplitArg::Validation)]
     split: SplitArg,
-    /// Evaluate only every K-th checkpoint (by version order), plus the newest.
+    /// Evaluate only every K-th checkpoint (by version order), plus the newest (not with --follow).
     #[arg(long, default_value_t = 1, value_name = "K")]
     every: usize,
     /// Keep watching for new checkpoints (every 15 s) until Ctrl-C.
@@ -90,7 +90,10 @@ fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
     let mut added = 0;
     for (k, (dir, manifest)) in all.into_iter().enumerate() {
         let version = manifest.counters.version;
-        if (k % every != 0 && k + 1 != n) || done.contains(&(version, args.split.name().to_string())) {
+        // The newest joins only in a one-off pass: when following, every checkpoint is the
+        // newest once, and `--every` would mean nothing.
+        let newest = k + 1 == n && !args.follow;
+        if (k % every != 0 && !newest) || done.contains(&(version, args.split.name().to_string())) {
             continue;
         }
         let s = evaluate(&dir, args.split, data).with_context(|| format!("evaluating {}", dir.display()))?;
