@@ -56,6 +56,10 @@ pub struct PpoConfig {
     /// Initial log σ of the action distribution (the authors': 0, σ = 1). A smaller σ spends
     /// fewer early episodes on the heading-change penalty −200·r², which σ = 1 pays on most steps.
     pub log_std_init: f32,
+    /// Rewards are multiplied by this before GAE (the authors': 1). Their returns reach tens, so
+    /// with a shared trunk and `max_grad_norm` 0.5 the value loss owns the clipped gradient; a
+    /// scale of 0.1 gives the policy term its share back. `value_clip` is in scaled units.
+    pub reward_scale: f32,
 }
 
 /// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
@@ -94,6 +98,7 @@ impl Default for PpoConfig {
             behaviour_weight_max: 1.0,
             pg_advantage: PgAdvantage::Gae,
             log_std_init: 0.0,
+            reward_scale: 1.0,
         }
     }
 }
@@ -117,6 +122,9 @@ impl PpoConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(f, format!("{v}, must be a positive number"));
             }
+        }
+        if !(self.reward_scale > 0.0 && self.reward_scale.is_finite()) {
+            return bad("reward_scale", format!("{}, must be a positive number", self.reward_scale));
         }
         if !self.log_std_init.is_finite() {
             return bad("log_std_init", format!("{}, must be a finite number", self.log_std_init));
@@ -317,7 +325,8 @@ impl Ppo {
                 stats.policy_lag_mean += lag as f64;
                 stats.policy_lag_max = stats.policy_lag_max.max(lag);
                 let col = |v: &[f32], rows: usize| (0..rows).map(|t| v[t * r.envs + e]).collect::<Vec<f32>>();
-                let (rew, msk, tmo) = (col(&r.rewards, t_len), col(&r.masks, t_len + 1), col(&r.timeouts, t_len));
+                let rew: Vec<f32> = col(&r.rewards, t_len).into_iter().map(|x| x * cfg.reward_scale).collect();
+                let (msk, tmo) = (col(&r.masks, t_len + 1), col(&r.timeouts, t_len));
                 let behaviour_logp = col(&r.log_probs, t_len);
                 let seq = match &proximal {
                     None => {
@@ -735,5 +744,22 @@ mod tests {
         assert_eq!(a.values, b.values);
         assert_ne!(a.logp, b.logp);
         assert!(PpoConfig { log_std_init: f32::NAN, ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn reward_scale_equals_feeding_scaled_rewards() {
+        let pc = PolicyConfig::fast(14);
+        let dev = Device::flex().autodiff();
+        let mut scaled = Ppo::new(PpoConfig { reward_scale: 0.25, ..PpoConfig::default() }, pc.clone(), 11, dev.clone());
+        let mut plain = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
+        let batch: Vec<Rollout> = (0..2).map(|i| collected(&plain.model.valid(), &pc, 5, i)).collect();
+        let quartered: Vec<Rollout> = batch.iter().map(|r| Rollout { rewards: r.rewards.iter().map(|x| x * 0.25).collect(), ..r.clone() }).collect();
+        let (a, b) = (scaled.update(&batch, 5), plain.update(&quartered, 5));
+        assert_eq!((a.policy_loss, a.value_loss), (b.policy_loss, b.value_loss));
+        assert_eq!(outputs(&scaled, &batch[0]), outputs(&plain, &batch[0]));
+        // …and unlike the unscaled update.
+        let mut unscaled = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
+        assert_ne!(unscaled.update(&batch, 5).value_loss, a.value_loss);
+        assert!(PpoConfig { reward_scale: 0.0, ..PpoConfig::default() }.validate().is_err());
     }
 }

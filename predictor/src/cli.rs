@@ -58,6 +58,14 @@ pub struct TrainArgs {
     /// Fine-tune: start from these weights (safetensors) instead of a fresh initialisation.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Ours: train without the authors' three dropout layers (p = 0.5). The network is then
+    /// deterministic: every `--dropout` mode gives the same prediction, which is always cacheable.
+    #[arg(long)]
+    pub no_dropout: bool,
+    /// W of the UAW-PCG loss NLL + W·Mahalanobis (the paper's 10). A larger W widens the
+    /// predicted covariances (more points inside 1σ and 2σ than a Gaussian would put there).
+    #[arg(long, default_value_t = crate::train::MD_WEIGHT)]
+    pub md_weight: f64,
     /// Data directory holding hbs.csv: not a flag of its own, the front end's global `--data`
     /// (see [`PredictorCommand::with_data_dir`]); None uses the usual lookup.
     #[arg(skip)]
@@ -170,7 +178,7 @@ fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         set.validation.len(),
         set.train_full.len()
     );
-    let cfg = TrainConfig { loss: a.loss, epochs: a.epochs, batch: 10, lr: a.lr, lr_schedule: a.lr_schedule, lr_min: a.lr_min, optimizer: a.optimizer, init: a.init, seed: a.seed, out: a.out, resume: a.resume };
+    let cfg = TrainConfig { loss: a.loss, epochs: a.epochs, batch: 10, lr: a.lr, lr_schedule: a.lr_schedule, lr_min: a.lr_min, optimizer: a.optimizer, init: a.init, dropout: !a.no_dropout, md_weight: a.md_weight, seed: a.seed, out: a.out, resume: a.resume };
     let n_batches = set.train.len() / cfg.batch;
     let bar = ProgressBar::new((cfg.epochs * n_batches) as u64);
     bar.set_style(
@@ -237,15 +245,17 @@ fn pass_mean(r: &EvalResult) -> (Metrics, f64, f64) {
 
 fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let dir = data_dir(a.data.as_deref())?;
-    let (label, path) = match (&a.weights, a.pretrained) {
-        (Some(p), _) => (p.display().to_string(), p.clone()),
-        (None, Some(p)) => (p.name().to_string(), p.path(&dir)),
+    let (label, params) = match (&a.weights, a.pretrained) {
+        (Some(p), _) => (p.display().to_string(), Params::load(p)?),
+        (None, Some(p)) => (p.name().to_string(), p.load(&dir)?),
         (None, None) => anyhow::bail!("give --weights PATH or --pretrained NAME"),
     };
-    let params = Params::load(&path)?;
     let set = WindowSet::load(&dir.join(crowdnav_env::data_dir::HBS_FILE))?;
     let windows = set.split(a.split);
     let net = FastNet::new(&params);
+    if !params.trained_with_dropout && a.dropout != DropoutMode::Off {
+        tracing::info!("{label} was trained without dropout: `--dropout {:?}` gives its one deterministic prediction", a.dropout);
+    }
     let t0 = std::time::Instant::now();
     let r = evaluate(&net, &windows, a.dropout.with_seed(a.seed), a.samples, a.inside.into());
     let secs = t0.elapsed().as_secs_f64();
@@ -256,6 +266,7 @@ fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             let o = v.as_object_mut().unwrap();
             o.insert("model".into(), json!(label));
             o.insert("dropout".into(), json!(a.dropout));
+            o.insert("trained_with_dropout".into(), json!(params.trained_with_dropout));
             o.insert("split".into(), json!(a.split));
             o.insert("samples".into(), json!(a.samples.max(1)));
             o.insert("seconds".into(), json!(secs));

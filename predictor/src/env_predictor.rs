@@ -53,12 +53,14 @@ pub struct PcgPredictor {
 
 impl PcgPredictor {
     pub fn new(name: impl Into<String>, params: &Params, uncertainty_aware: bool, opts: &PredictorOptions) -> PcgPredictor {
-        let cache = (opts.cache && opts.dropout != DropoutMode::On).then(ExactCache::default);
+        // A network trained without dropout has no masks to draw: every mode is `off` (and cacheable).
+        let dropout = if params.trained_with_dropout { opts.dropout } else { DropoutMode::Off };
+        let cache = (opts.cache && dropout != DropoutMode::On).then(ExactCache::default);
         PcgPredictor {
             name: name.into(),
             uncertainty_aware,
             net: Arc::new(FastNet::new(params)),
-            dropout: opts.dropout,
+            dropout,
             seed: opts.seed,
             calls: AtomicU64::new(0),
             engines: Mutex::new(Vec::new()),
@@ -209,7 +211,7 @@ pub fn forecast(ped: usize, p: &PedPrediction) -> PedestrianForecast {
 /// (its `predictor_weights/` holds the authors' files); `None` uses the usual lookup
 /// (`CROWDNAV_DATA_DIR`, then the user cache).
 pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &PredictorOptions) -> anyhow::Result<Arc<PcgPredictor>> {
-    let (label, path, uaw) = match Pretrained::parse(name_or_path) {
+    let (label, params, uaw) = match Pretrained::parse(name_or_path) {
         Some(p) => {
             let dir = match p {
                 Pretrained::UawPcg | Pretrained::PcgItsc2023 => {
@@ -217,7 +219,7 @@ pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &Predic
                 }
                 _ => std::path::PathBuf::new(),
             };
-            (p.name().to_string(), p.path(&dir), Some(p.uncertainty_aware()))
+            (p.name().to_string(), p.load(&dir)?, p.uncertainty_aware())
         }
         None => {
             let path = std::path::PathBuf::from(name_or_path);
@@ -227,13 +229,13 @@ pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &Predic
                 );
             }
             let label = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            (label, path, None)
+            let uaw = opts.uncertainty_aware.or_else(|| crate::weights::metadata_flag(&path, "uncertainty_aware")).ok_or_else(|| {
+                anyhow::anyhow!("{}: cannot tell whether the model is uncertainty-aware; say so explicitly", path.display())
+            })?;
+            (label, Params::load(&path)?, uaw)
         }
     };
-    let params = Params::load(&path)?;
-    let uaw = opts.uncertainty_aware.or(uaw).or_else(|| crate::weights::metadata_flag(&path, "uncertainty_aware")).ok_or_else(|| {
-        anyhow::anyhow!("{}: cannot tell whether the model is uncertainty-aware; say so explicitly", path.display())
-    })?;
+    let uaw = opts.uncertainty_aware.unwrap_or(uaw);
     Ok(Arc::new(PcgPredictor::new(label, &params, uaw, opts)))
 }
 

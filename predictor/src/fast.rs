@@ -36,6 +36,8 @@ pub struct FastNet {
     bias: Vec<f32>,
     out_w: Vec<f32>,
     out_b: Vec<f32>,
+    /// False for a model trained without dropout: masks are then ignored.
+    dropout: bool,
     avx2: bool,
 }
 
@@ -71,6 +73,7 @@ impl FastNet {
             bias,
             out_w: p.out_w.clone(),
             out_b: p.out_b.clone(),
+            dropout: p.trained_with_dropout,
             avx2,
         }
     }
@@ -84,6 +87,7 @@ impl FastNet {
     /// `j` keeps unit `j` of embedding `l` (order e_pos, e_ped, e_veh); `None` is dropout off.
     #[inline]
     pub fn embed(&self, d: [f32; 2], g_ped: &[f32; SECTORS], g_veh: &[f32; SECTORS], masks: Option<[u64; 3]>, x: &mut [f32]) {
+        let masks = masks.filter(|_| self.dropout);
         #[cfg(target_arch = "x86_64")]
         if self.avx2 {
             // SAFETY: the CPU supports AVX2 and FMA (checked at construction).

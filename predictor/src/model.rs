@@ -148,7 +148,8 @@ impl PcgModel {
         }
     }
 
-    /// The PyTorch-layout parameters of this model (for saving and for the fast path).
+    /// The PyTorch-layout parameters of this model (for saving and for the fast path), marked
+    /// as trained with dropout.
     pub fn to_params(&self) -> Params {
         let v2 = |t: &Param<Tensor<2>>| t.val().into_data().try_into_vec::<f32>().expect("f32 tensor");
         let v1 = |t: &Param<Tensor<1>>| t.val().into_data().try_into_vec::<f32>().expect("f32 tensor");
@@ -180,6 +181,8 @@ impl PcgModel {
             veh_b,
             out_w,
             out_b,
+            // The module does not know how it was trained; the trainer sets this.
+            trained_with_dropout: true,
         }
     }
 

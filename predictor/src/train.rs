@@ -28,7 +28,7 @@ use crate::fast::FastNet;
 use crate::grid::{self, Inside};
 use crate::model::{PcgConfig, PcgModel, loss_terms};
 use crate::rollout::Dropout;
-use crate::weights::{EMB, HID};
+use crate::weights::{EMB, HID, Params};
 
 /// Weight of the Mahalanobis term in UAW-PCG (hard-coded by the authors, §10.9).
 pub const MD_WEIGHT: f64 = 10.0;
@@ -87,6 +87,11 @@ pub struct TrainConfig {
     pub optimizer: OptimizerKind,
     /// Start from these weights instead of a fresh initialisation (fine-tuning); ignored on resume.
     pub init: Option<PathBuf>,
+    /// The authors' three dropout layers (p = 0.5) during training. Ours: `false` trains a
+    /// deterministic network (no MC noise at inference, so its predictions can always be cached).
+    pub dropout: bool,
+    /// W of the UAW-PCG loss NLL + W·MD (the paper's 10, [`MD_WEIGHT`]).
+    pub md_weight: f64,
     pub seed: u64,
     /// Best-on-validation weights (PyTorch-named safetensors).
     pub out: PathBuf,
@@ -169,7 +174,8 @@ fn t2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
 
 /// The loss of one batch of windows (the authors' per-window mean over 11·N entries, divided by
 /// the batch size, summed), as a scalar tensor with gradients.
-pub fn batch_loss(model: &PcgModel, windows: &[&Window], prepared: &[&Prepared], loss: LossKind, batch_size: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<1> {
+pub fn batch_loss(model: &PcgModel, windows: &[&Window], prepared: &[&Prepared], cfg: &TrainConfig, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<1> {
+    let batch_size = cfg.batch;
     let rows: usize = prepared.iter().map(|p| p.n).sum();
     let mut h = Tensor::<2>::zeros([rows, HID], device);
     let mut c = Tensor::<2>::zeros([rows, HID], device);
@@ -211,21 +217,23 @@ pub fn batch_loss(model: &PcgModel, windows: &[&Window], prepared: &[&Prepared],
             base += n;
         }
         let d = if s < OBS { t2(dvec, rows, 2, device) } else { mu_prev.clone().expect("step ≥ 6 follows step 5") };
-        let masks = [0, 1, 2].map(|_| {
-            let mut m = Vec::with_capacity(rows * EMB);
-            for _ in 0..rows {
-                let bits = rng.next_u64();
-                m.extend((0..EMB).map(|j| if (bits >> j) & 1 == 1 { 2.0f32 } else { 0.0 }));
-            }
-            t2(m, rows, EMB, device)
+        let masks = cfg.dropout.then(|| {
+            [0, 1, 2].map(|_| {
+                let mut m = Vec::with_capacity(rows * EMB);
+                for _ in 0..rows {
+                    let bits = rng.next_u64();
+                    m.extend((0..EMB).map(|j| if (bits >> j) & 1 == 1 { 2.0f32 } else { 0.0 }));
+                }
+                t2(m, rows, EMB, device)
+            })
         });
-        let (o, h2, c2) = model.step(d, t2(gp, rows, 8, device), t2(gv, rows, 8, device), h, c, Some(masks));
+        let (o, h2, c2) = model.step(d, t2(gp, rows, 8, device), t2(gv, rows, 8, device), h, c, masks);
         h = h2;
         c = c2;
         let (nll, md) = loss_terms(o.clone(), t2(yv, rows, 2, device));
-        let entry = match loss {
+        let entry = match cfg.loss {
             LossKind::Nll => nll,
-            LossKind::Uaw => nll + md.mul_scalar(MD_WEIGHT),
+            LossKind::Uaw => nll + md.mul_scalar(cfg.md_weight),
         };
         let step_loss = (entry * wrow.clone()).sum();
         total = Some(match total {
@@ -263,6 +271,7 @@ pub fn batch_loss(model: &PcgModel, windows: &[&Window], prepared: &[&Prepared],
 
 /// Trains; `on_batch(epoch, batch, n_batches, loss)` reports progress. Returns the epoch history.
 pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize, usize, usize, f64), mut on_epoch: impl FnMut(&EpochRecord, bool)) -> anyhow::Result<Vec<EpochRecord>> {
+    anyhow::ensure!(cfg.md_weight.is_finite() && cfg.md_weight >= 0.0, "--md-weight {}: must be a non-negative number", cfg.md_weight);
     let device = Device::default().autodiff();
     let train_windows = set.split(WindowSplit::Train);
     let val_windows = set.split(WindowSplit::Validation);
@@ -302,14 +311,14 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
             let idx = &order[b * cfg.batch..(b + 1) * cfg.batch];
             let ws: Vec<&Window> = idx.iter().map(|&k| train_windows[k]).collect();
             let ps: Vec<&Prepared> = idx.iter().map(|&k| &prepared[k]).collect();
-            let loss = batch_loss(&model, &ws, &ps, cfg.loss, cfg.batch, &mut rng, &device);
+            let loss = batch_loss(&model, &ws, &ps, cfg, &mut rng, &device);
             let value = loss.clone().into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             model = optim.step(lr, model, grads);
             sum += value;
             on_batch(epoch, b, n_batches, value);
         }
-        let params = model.valid().to_params();
+        let params = Params { trained_with_dropout: cfg.dropout, ..model.valid().to_params() };
         let net = FastNet::new(&params);
         let m = evaluate(&net, &val_windows, Dropout::On { seed: 0x7A1 }, 1, Inside::Skip).single;
         let rec = EpochRecord { epoch, train_loss: sum / n_batches as f64, val_ade: m.ade, val_fde: m.fde, val_nll: m.nll.mean, seconds: t0.elapsed().as_secs_f64(), lr };
@@ -322,6 +331,10 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
             meta.insert("epoch".to_string(), epoch.to_string());
             meta.insert("val_ade".to_string(), format!("{:.5}", m.ade));
             meta.insert("loss".to_string(), format!("{:?}", cfg.loss).to_lowercase());
+            meta.insert("dropout".to_string(), if cfg.dropout { "0.5" } else { "none" }.to_string());
+            if cfg.loss == LossKind::Uaw {
+                meta.insert("md_weight".to_string(), cfg.md_weight.to_string());
+            }
             params.save(&cfg.out, Some(meta))?;
         }
         state.history.push(rec.clone());

@@ -32,6 +32,10 @@ pub struct Params {
     pub veh_b: Vec<f32>,
     pub out_w: Vec<f32>,
     pub out_b: Vec<f32>,
+    /// Whether the network was trained with its three dropout layers (p = 0.5, the authors').
+    /// A model trained without them (`predictor train --no-dropout`, metadata `dropout = "none"`)
+    /// ignores dropout masks, so every inference mode gives its one deterministic prediction.
+    pub trained_with_dropout: bool,
 }
 
 /// `(name, shape)` of every tensor, in the checkpoint's order.
@@ -83,6 +87,7 @@ impl Params {
             out_b: take(),
             veh_w: take(),
             veh_b: take(),
+            trained_with_dropout: true,
         }
     }
 
@@ -107,7 +112,9 @@ impl Params {
             let data: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
             out.push(data);
         }
-        Ok(Params::from_vec(out))
+        let mut params = Params::from_vec(out);
+        params.trained_with_dropout = st_metadata(bytes, "dropout").is_none_or(|v| v != "none");
+        Ok(params)
     }
 
     /// Writes the PyTorch-named safetensors file.
@@ -178,7 +185,27 @@ impl Pretrained {
     }
 }
 
-/// Directory of our committed weights.
+/// Our committed weights, compiled in so that an installed `crowdnav` has them too.
+const CROWDNAV_UAW_PCG: &[u8] = include_bytes!("../weights/crowdnav_uaw_pcg.safetensors");
+const CROWDNAV_PCG: &[u8] = include_bytes!("../weights/crowdnav_pcg.safetensors");
+
+impl Pretrained {
+    /// The parameters: ours from the compiled-in copy (or from `CROWDNAV_PREDICTOR_WEIGHTS` when
+    /// set), the authors' from [`Pretrained::path`].
+    pub fn load(self, data_dir: &Path) -> anyhow::Result<Params> {
+        let embedded = match self {
+            Pretrained::CrowdnavUawPcg => Some(CROWDNAV_UAW_PCG),
+            Pretrained::CrowdnavPcg => Some(CROWDNAV_PCG),
+            Pretrained::UawPcg | Pretrained::PcgItsc2023 => None,
+        };
+        match embedded.filter(|_| std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS").is_none()) {
+            Some(bytes) => Params::from_bytes(bytes).with_context(|| format!("compiled-in `{}` weights", self.name())),
+            None => Params::load(&self.path(data_dir)),
+        }
+    }
+}
+
+/// Directory of our committed weights (the source of the compiled-in copies).
 pub fn own_weights_dir() -> PathBuf {
     std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS")
         .map(PathBuf::from)
@@ -188,6 +215,36 @@ pub fn own_weights_dir() -> PathBuf {
 /// A `"true"`/`"false"` entry of a weight file's safetensors metadata.
 pub fn metadata_flag(path: &Path, key: &str) -> Option<bool> {
     let bytes = std::fs::read(path).ok()?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes).ok()?;
-    meta.metadata().as_ref()?.get(key).map(|v| v == "true")
+    st_metadata(&bytes, key).map(|v| v == "true")
+}
+
+/// One entry of a safetensors file's metadata.
+fn st_metadata(bytes: &[u8], key: &str) -> Option<String> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).ok()?;
+    meta.metadata().as_ref()?.get(key).cloned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> Params {
+        let v = TENSORS.iter().map(|(_, shape)| (0..shape.iter().product::<usize>()).map(|k| k as f32 * 1e-3).collect()).collect();
+        Params::from_vec(v)
+    }
+
+    #[test]
+    fn the_dropout_metadata_survives_a_save_and_load() {
+        let dir = std::env::temp_dir().join(format!("crowdnav-weights-{}", std::process::id()));
+        let (with, without) = (dir.join("with.safetensors"), dir.join("without.safetensors"));
+        tiny().save(&with, None).unwrap();
+        let meta = HashMap::from([("dropout".to_string(), "none".to_string())]);
+        tiny().save(&without, Some(meta)).unwrap();
+        // No entry is the authors' files: trained with dropout.
+        assert!(Params::load(&with).unwrap().trained_with_dropout);
+        let p = Params::load(&without).unwrap();
+        assert!(!p.trained_with_dropout);
+        assert_eq!(Params { trained_with_dropout: true, ..p }, tiny());
+        std::fs::remove_dir_all(dir).ok();
+    }
 }

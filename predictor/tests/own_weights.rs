@@ -10,32 +10,42 @@ use crowdnav_predictor::fast::FastNet;
 use crowdnav_predictor::grid::Inside;
 use crowdnav_predictor::rollout::Dropout;
 use crowdnav_predictor::weights::metadata_flag;
-use crowdnav_predictor::{Pretrained, eval};
+use crowdnav_predictor::{Params, Pretrained, eval};
+
+/// The compiled-in copy is the committed file, and the model has no dropout: `on` gives the same
+/// prediction as `off`.
+fn deterministic(p: Pretrained) -> Params {
+    let params = params(p);
+    assert_eq!(params, Params::load(&p.path(&data_dir())).unwrap(), "compiled-in {} = predictor/weights/", p.name());
+    assert!(!params.trained_with_dropout);
+    params
+}
 
 #[test]
-fn crowdnav_uaw_pcg_keeps_its_table_ii_numbers() {
+fn crowdnav_uaw_pcg_meets_the_papers_table_ii_row() {
     let path = Pretrained::CrowdnavUawPcg.path(&data_dir());
     assert_eq!(metadata_flag(&path, "uncertainty_aware"), Some(true));
+    let net = FastNet::new(&deterministic(Pretrained::CrowdnavUawPcg));
     let set = windows();
-    let r = eval::evaluate(&FastNet::new(&params(Pretrained::CrowdnavUawPcg)), &set.split(WindowSplit::Test), Dropout::On { seed: 7 }, 5, Inside::Skip);
-    let n = r.passes.len() as f64;
-    let ade = r.passes.iter().map(|m| m.ade).sum::<f64>() / n;
-    // README: one pass ADE 0.354, FDE 0.776; the 5-pass ensemble ADE 0.337, NLL 0.463.
-    assert!(ade < 0.36, "single-pass ADE {ade}");
-    let e = r.ensemble.expect("5 passes give an ensemble");
-    assert!(e.ade < 0.34, "ensemble ADE {}", e.ade);
-    assert!(e.nll.mean < 0.537, "ensemble NLL {} (the paper's 0.537)", e.nll.mean);
-    assert!(e.desv[1].abs() <= 0.09 && e.desv[2].abs() <= 0.09, "ΔESV {:?}", e.desv);
+    let test = set.split(WindowSplit::Test);
+    let off = eval::evaluate(&net, &test, Dropout::Off, 1, Inside::Skip).single;
+    let on = eval::evaluate(&net, &test, Dropout::On { seed: 7 }, 1, Inside::Skip).single;
+    assert_eq!((on.ade, on.fde, on.nll.mean), (off.ade, off.fde, off.nll.mean));
+    // README: ADE 0.236, FDE 0.572, NLL −1.134, ΔESV 0.344, 0.079, −0.007 (paper 0.333, 0.732, 0.537).
+    assert!(off.ade <= 0.333, "ADE {}", off.ade);
+    assert!(off.fde <= 0.732, "FDE {}", off.fde);
+    assert!(off.nll.mean <= 0.537, "NLL {}", off.nll.mean);
+    assert!(off.desv[1].abs() <= 0.09 && off.desv[2].abs() <= 0.09, "ΔESV {:?}", off.desv);
 }
 
 #[test]
 fn crowdnav_pcg_is_the_uncertainty_unaware_model() {
     let path = Pretrained::CrowdnavPcg.path(&data_dir());
     assert_eq!(metadata_flag(&path, "uncertainty_aware"), Some(false));
+    let net = FastNet::new(&deterministic(Pretrained::CrowdnavPcg));
     let set = windows();
-    let r = eval::evaluate(&FastNet::new(&params(Pretrained::CrowdnavPcg)), &set.split(WindowSplit::Test), Dropout::On { seed: 7 }, 2, Inside::Skip);
-    let ade = r.passes.iter().map(|m| m.ade).sum::<f64>() / 2.0;
-    // README: one pass ADE 0.463; NLL-only training leaves it overconfident (negative ΔESV).
-    assert!(ade < 0.48, "single-pass ADE {ade}");
-    assert!(r.single.desv.iter().all(|&d| d < 0.0), "ΔESV {:?}", r.single.desv);
+    let m = eval::evaluate(&net, &set.split(WindowSplit::Test), Dropout::Off, 1, Inside::Skip).single;
+    // README: ADE 0.239 (paper PCG 0.343); NLL-only training leaves it overconfident (negative ΔESV).
+    assert!(m.ade < 0.25, "ADE {}", m.ade);
+    assert!(m.desv.iter().all(|&d| d < 0.0), "ΔESV {:?}", m.desv);
 }

@@ -9,8 +9,9 @@ use crowdnav_predictor::{Params, Pretrained};
 
 pub use crowdnav_env::testkit::{data_dir, golden_dir};
 
+/// The named weights as the CLI loads them (ours from the compiled-in copy).
 pub fn params(p: Pretrained) -> Params {
-    Params::load(&p.path(&data_dir())).expect("published weights load")
+    p.load(&data_dir()).expect("published weights load")
 }
 
 pub fn windows() -> Arc<WindowSet> {
