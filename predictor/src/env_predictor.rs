@@ -55,6 +55,9 @@ impl PcgPredictor {
     pub fn new(name: impl Into<String>, params: &Params, uncertainty_aware: bool, opts: &PredictorOptions) -> PcgPredictor {
         // A network trained without dropout has no masks to draw: every mode is `off` (and cacheable).
         let dropout = if params.trained_with_dropout { opts.dropout } else { DropoutMode::Off };
+        if dropout != opts.dropout {
+            tracing::info!("predictor trained without dropout: dropout {:?} runs as off", opts.dropout);
+        }
         let cache = (opts.cache && dropout != DropoutMode::On).then(ExactCache::default);
         PcgPredictor {
             name: name.into(),

@@ -49,3 +49,15 @@ fn crowdnav_pcg_is_the_uncertainty_unaware_model() {
     assert!(m.ade < 0.25, "ADE {}", m.ade);
     assert!(m.desv.iter().all(|&d| d < 0.0), "ΔESV {:?}", m.desv);
 }
+
+#[test]
+fn the_simulator_runs_a_dropout_free_model_as_off_and_caches_it() {
+    use crowdnav_predictor::{DropoutMode, PredictorOptions, load_predictor};
+    let opts = PredictorOptions { dropout: DropoutMode::On, ..PredictorOptions::default() };
+    let ours = load_predictor("crowdnav-uaw-pcg", None, &opts).unwrap();
+    assert_eq!(ours.dropout(), DropoutMode::Off);
+    assert!(ours.cache().is_some());
+    let authors = load_predictor("uaw-pcg", Some(&data_dir()), &opts).unwrap();
+    assert_eq!(authors.dropout(), DropoutMode::On);
+    assert!(authors.cache().is_none());
+}
