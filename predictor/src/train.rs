@@ -4,7 +4,8 @@
 //! steps, batches of 10 windows (one optimiser step each, the 10 windows stepped together as
 //! independent rows, which equals the authors' per-window gradient accumulation), RMSprop
 //! lr 1e-3, α 0.99, ε 1e-8, no momentum, no clipping, no schedule. Ours, behind options:
-//! a cosine-annealed rate (`--lr-schedule cosine`) and fine-tuning from given weights (`--init`).
+//! a cosine-annealed rate (`--lr-schedule cosine`), fine-tuning from given weights (`--init`),
+//! training without the dropout layers (`--no-dropout`) and another W (`--md-weight`).
 //!
 //! Unlike the authors, the checkpoint is selected on our validation split (see [`crate::data`]):
 //! after every epoch the fast path evaluates validation ADE (dropout on, fixed seed, the way the
