@@ -222,7 +222,7 @@ pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &Predic
                 }
                 _ => std::path::PathBuf::new(),
             };
-            (p.name().to_string(), p.load(&dir)?, p.uncertainty_aware())
+            (p.name().to_string(), p.load(&dir)?, Some(p.uncertainty_aware()))
         }
         None => {
             let path = std::path::PathBuf::from(name_or_path);
@@ -232,13 +232,12 @@ pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &Predic
                 );
             }
             let label = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            let uaw = opts.uncertainty_aware.or_else(|| crate::weights::metadata_flag(&path, "uncertainty_aware")).ok_or_else(|| {
-                anyhow::anyhow!("{}: cannot tell whether the model is uncertainty-aware; say so explicitly", path.display())
-            })?;
-            (label, Params::load(&path)?, uaw)
+            (label, Params::load(&path)?, crate::weights::metadata_flag(&path, "uncertainty_aware"))
         }
     };
-    let uaw = opts.uncertainty_aware.unwrap_or(uaw);
+    let uaw = opts.uncertainty_aware.or(uaw).ok_or_else(|| {
+        anyhow::anyhow!("{name_or_path}: cannot tell whether the model is uncertainty-aware; say so explicitly")
+    })?;
     Ok(Arc::new(PcgPredictor::new(label, &params, uaw, opts)))
 }
 
