@@ -332,7 +332,6 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
             meta.insert("epoch".to_string(), epoch.to_string());
             meta.insert("val_ade".to_string(), format!("{:.5}", m.ade));
             meta.insert("loss".to_string(), format!("{:?}", cfg.loss).to_lowercase());
-            meta.insert("dropout".to_string(), if cfg.dropout { "0.5" } else { "none" }.to_string());
             if cfg.loss == LossKind::Uaw {
                 meta.insert("md_weight".to_string(), cfg.md_weight.to_string());
             }

@@ -117,8 +117,11 @@ impl Params {
         Ok(params)
     }
 
-    /// Writes the PyTorch-named safetensors file.
+    /// Writes the PyTorch-named safetensors file; its `dropout` metadata entry comes from
+    /// [`Params::trained_with_dropout`].
     pub fn save(&self, path: &Path, metadata: Option<HashMap<String, String>>) -> anyhow::Result<()> {
+        let mut metadata = metadata.unwrap_or_default();
+        metadata.insert("dropout".to_string(), if self.trained_with_dropout { "0.5" } else { "none" }.to_string());
         let bytes: Vec<Vec<u8>> = self.tensors().iter().map(|t| t.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
         let views: Vec<(String, TensorView<'_>)> = TENSORS
             .iter()
@@ -128,7 +131,7 @@ impl Params {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).ok();
         }
-        safetensors::serialize_to_file(views, metadata, path)?;
+        safetensors::serialize_to_file(views, Some(metadata), path)?;
         Ok(())
     }
 
@@ -238,9 +241,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("crowdnav-weights-{}", std::process::id()));
         let (with, without) = (dir.join("with.safetensors"), dir.join("without.safetensors"));
         tiny().save(&with, None).unwrap();
-        let meta = HashMap::from([("dropout".to_string(), "none".to_string())]);
-        tiny().save(&without, Some(meta)).unwrap();
-        // No entry is the authors' files: trained with dropout.
+        Params { trained_with_dropout: false, ..tiny() }.save(&without, None).unwrap();
         assert!(Params::load(&with).unwrap().trained_with_dropout);
         let p = Params::load(&without).unwrap();
         assert!(!p.trained_with_dropout);
