@@ -148,6 +148,10 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
                         format!("weights broadcast to {} ({} MB)", r.weights.receivers, r.weights.bytes / 1_000_000),
                         format!("median {:.1} ms, max {:.1} ms", r.weights.median_ms, r.weights.max_ms),
                     ],
+                    vec![
+                        "sha256 of the blob / hashing floor".into(),
+                        format!("{:.1} ms / {:.1} ms", r.weights.sha256_ms, r.weights.hash_floor_ms),
+                    ],
                 ],
             );
         }

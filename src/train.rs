@@ -52,7 +52,7 @@ impl Network {
     }
 }
 
-/// What the policy's robot embedding reads (see `PolicyConfig::goal_relative_robot`).
+/// The frame of the policy's inputs (see `PolicyConfig::goal_relative_robot` and `ego_frame`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RobotInput {
@@ -61,6 +61,9 @@ pub enum RobotInput {
     World,
     /// Ours: the goal relative to the AV, the heading as cos/sin, the goal distance.
     GoalRelative,
+    /// Ours: the robot row and every pedestrian row in the AV's heading frame
+    /// (`PolicyConfig::ego_frame`).
+    Ego,
 }
 
 /// The `[run]` section: what one training run is.
@@ -83,14 +86,17 @@ pub struct RunSettings {
     /// A file holding the run's shared key: actors sign rollout chunks (HMAC-SHA256) and the
     /// learner rejects unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
     pub hmac_key_file: Option<PathBuf>,
-    /// The policy's robot input: `world` (the authors') or `goal-relative` (ours).
+    /// The policy's input frame: `world` (the authors'), `goal-relative` or `ego` (ours).
     pub robot_input: RobotInput,
 }
 
 impl RunSettings {
     /// The policy network of this run for `spatial_width` features per pedestrian.
     pub fn policy_config(&self, spatial_width: usize) -> PolicyConfig {
-        self.network.config(spatial_width).with_goal_relative_robot(self.robot_input == RobotInput::GoalRelative)
+        self.network
+            .config(spatial_width)
+            .with_goal_relative_robot(self.robot_input == RobotInput::GoalRelative)
+            .with_ego_frame(self.robot_input == RobotInput::Ego)
     }
 }
 

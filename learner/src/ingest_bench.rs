@@ -57,6 +57,11 @@ pub struct BroadcastReport {
     pub rounds_ms: Vec<f64>,
     pub median_ms: f64,
     pub max_ms: f64,
+    /// One sha256 of the blob on this machine, ms (median of 5).
+    pub sha256_ms: f64,
+    /// The hashing alone on the critical path: the learner's digest, then every receiver's
+    /// check shared over this machine's cores (`sha256_ms · (1 + receivers / cores)`), ms.
+    pub hash_floor_ms: f64,
 }
 
 const KEY: &[u8] = b"bench ingest shared key, 32 byte";
@@ -235,6 +240,20 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
     for (s, _) in receivers {
         s.close().await.ok();
     }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let sha256_ms = median(
+        (0..5)
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(crowdnav_proto::sha256(&blob));
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    );
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
     let mut sorted = rounds_ms.clone();
     sorted.sort_by(f64::total_cmp);
     Ok(BroadcastReport {
@@ -243,6 +262,8 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
         receivers: b.weight_receivers,
         median_ms: sorted[sorted.len() / 2],
         max_ms: *sorted.last().expect("at least one round"),
+        sha256_ms,
+        hash_floor_ms: sha256_ms * (1.0 + b.weight_receivers as f64 / cores),
         rounds_ms,
     })
 }

@@ -54,6 +54,13 @@ pub struct PolicyConfig {
     /// the network must learn first; world axes are kept, as the pedestrian rows use them.
     #[config(default = false)]
     pub goal_relative_robot: bool,
+    /// Ours (off = the authors'): every input in the AV's heading frame. R1 reads `[v_fwd, v_lat,
+    /// g_fwd, g_lat, r, cos β, sin β, v_pref, |g−p|/10]` (β the bearing of the goal) and each visible
+    /// pedestrian row is rotated by −θ (offsets x ↦ Mx, covariances Σ ↦ MΣMᵀ). In world axes "a
+    /// pedestrian ahead" is a different input for every heading; here it is one, so the policy
+    /// need not learn the rotation before it can learn to yield. Overrides `goal_relative_robot`.
+    #[config(default = false)]
+    pub ego_frame: bool,
 }
 
 /// Parameters of the dead `human_node_final_linear` (256 → 2) that the PyTorch state dict holds but

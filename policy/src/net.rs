@@ -18,7 +18,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::config::PolicyConfig;
 use crate::init::{InitRng, LinearInit, linear, orthogonal, param1, param2, uniform};
-use crate::obs::ObsBatch;
+use crate::obs::{ObsBatch, PAD};
 
 /// Score of a masked key: far below any real score, so its softmax weight is exactly 0 in f32
 /// (PyTorch uses −∞ in the MHA and −1e9 in the robot–human attention; both give weight 0 here).
@@ -128,6 +128,8 @@ pub struct PolicyNet {
     pub hidden: usize,
     /// See [`PolicyConfig::goal_relative_robot`].
     pub goal_relative_robot: bool,
+    /// See [`PolicyConfig::ego_frame`].
+    pub ego_frame: bool,
 }
 
 /// `[vx, vy, px, py, r, gx, gy, v_pref, θ]` rows → `[vx, vy, gx−px, gy−py, r, cos θ, sin θ,
@@ -141,6 +143,49 @@ pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
             [vx, vy, dx, dy, r, theta.cos(), theta.sin(), v_pref, (dx * dx + dy * dy).sqrt() / 10.0]
         })
         .collect()
+}
+
+/// The batch in each AV's heading frame (see [`PolicyConfig::ego_frame`]): robot rows become
+/// `[v_fwd, v_lat, g_fwd, g_lat, r, cos β, sin β, v_pref, |g−p|/10]`; pedestrian rows are rotated
+/// by −θ, padding rows (first entry [`PAD`]) are left as they are. The spatial width says what a
+/// row holds (spec §2.2): 2 / 14 are offsets only; 42 is an offset, a 2×2 dummy, 6 offsets and 6
+/// row-major 2×2 covariances.
+pub fn ego_frame(obs: &ObsBatch) -> ObsBatch {
+    let mut out = obs.clone();
+    let (w, s) = (obs.width, obs.slots);
+    // Where the (x, y) offsets and the 2×2 covariances start in a row.
+    let (offsets, covs): (Vec<usize>, Vec<usize>) = if w == 42 {
+        ([0].into_iter().chain((6..18).step_by(2)).collect(), [2].into_iter().chain((18..42).step_by(4)).collect())
+    } else {
+        ((0..w).step_by(2).collect(), Vec::new())
+    };
+    for (b, u) in obs.robot.chunks_exact(9).enumerate() {
+        let [vx, vy, px, py, r, gx, gy, v_pref, theta] = u.try_into().expect("rows of 9");
+        let (c, sn) = (theta.cos(), theta.sin());
+        let rot = |x: f32, y: f32| (c * x + sn * y, -sn * x + c * y);
+        let (v_fwd, v_lat) = rot(vx, vy);
+        let (g_fwd, g_lat) = rot(gx - px, gy - py);
+        let dist = (g_fwd * g_fwd + g_lat * g_lat).sqrt();
+        let (cb, sb) = if dist > 0.0 { (g_fwd / dist, g_lat / dist) } else { (1.0, 0.0) };
+        out.robot[b * 9..(b + 1) * 9].copy_from_slice(&[v_fwd, v_lat, g_fwd, g_lat, r, cb, sb, v_pref, dist / 10.0]);
+        for row in out.spatial[b * s * w..(b + 1) * s * w].chunks_exact_mut(w) {
+            if row[0] == PAD {
+                continue;
+            }
+            for &k in &offsets {
+                (row[k], row[k + 1]) = rot(row[k], row[k + 1]);
+            }
+            for &k in &covs {
+                // x_ego = M x with M = [[c, s], [−s, c]], so Σ_ego = M Σ Mᵀ.
+                let (a, bb, d) = (row[k], row[k + 1], row[k + 3]);
+                let xx = c * c * a + 2.0 * c * sn * bb + sn * sn * d;
+                let yy = sn * sn * a - 2.0 * c * sn * bb + c * c * d;
+                let xy = (c * c - sn * sn) * bb + c * sn * (d - a);
+                row[k..k + 4].copy_from_slice(&[xx, xy, xy, yy]);
+            }
+        }
+    }
+    out
 }
 
 /// Outputs of a batched forward over `rows` observations.
@@ -248,6 +293,7 @@ impl PolicyConfig {
             log_std: param1(vec![self.log_std_init; self.action_dim], device),
             rh_score_scale: self.rh_score_scale(),
             goal_relative_robot: self.goal_relative_robot,
+            ego_frame: self.ego_frame,
             hidden: self.hidden,
         }
     }
@@ -360,8 +406,15 @@ impl PolicyNet {
 
     /// GRU input `[rows, 2·gru_embed]` = cat(ReLU(G1(r)), ReLU(G2(c))) (spec §4.2 items 1–6).
     fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool) -> Tensor<2> {
+        let ego;
+        let obs = if self.ego_frame {
+            ego = ego_frame(obs);
+            &ego
+        } else {
+            obs
+        };
         let b = obs.batch;
-        let robot = if self.goal_relative_robot { goal_relative(&obs.robot) } else { obs.robot.clone() };
+        let robot = if self.goal_relative_robot && !self.ego_frame { goal_relative(&obs.robot) } else { obs.robot.clone() };
         let r = relu(self.robot_linear.forward(tensor2(robot, [b, 9], device)));
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);

@@ -404,3 +404,75 @@ fn goal_relative_robot_input_sees_only_the_goal_offset() {
         assert_eq!(a.mean == b.mean && a.value == b.value, invariant, "goal_relative_robot = {relative}");
     }
 }
+
+/// A 42-wide (UAW) row for a pedestrian at offset `(dx, dy)` with every covariance `cov` (row-major).
+fn uaw_row(dx: f32, dy: f32, cov: [f32; 4]) -> Vec<f32> {
+    let mut row = vec![dx, dy, 1.0, 0.0, 0.0, 1.0];
+    (1..=6).for_each(|k| row.extend([dx + 0.3 * k as f32, dy - 0.1 * k as f32]));
+    (0..6).for_each(|_| row.extend(cov));
+    row
+}
+
+#[test]
+fn ego_frame_rotates_offsets_and_covariances_and_keeps_padding() {
+    // AV at (40, 20) heading +y (θ = π/2), goal 5 m ahead, driving 2 m/s forward.
+    let theta = std::f32::consts::FRAC_PI_2;
+    let robot = vec![0.0, 2.0, 40.0, 20.0, 1.0, 40.0, 25.0, 4.1667, theta];
+    // A pedestrian 3 m ahead whose uncertainty is long along world x (= the AV's left–right).
+    let mut spatial = uaw_row(0.0, 3.0, [4.0, 0.5, 0.5, 1.0]);
+    spatial.extend(vec![PAD; 42]);
+    let ego = ego_frame(&ObsBatch::new(robot, spatial, vec![1], 2, 42));
+    let near = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    assert!(near(&ego.robot, &[2.0, 0.0, 5.0, 0.0, 1.0, 1.0, 0.0, 4.1667, 0.5]), "{:?}", ego.robot);
+    let row = &ego.spatial[..42];
+    assert!(near(&row[..6], &[3.0, 0.0, 1.0, 0.0, 0.0, 1.0]), "{row:?}");
+    // Step 1 was (0.3, 2.9) in world axes: 2.9 ahead, 0.3 to the right (negative lateral).
+    assert!(near(&row[6..8], &[2.9, -0.3]), "{row:?}");
+    // x ↦ (y, −x): the variance moves to the lateral axis, the covariance changes sign.
+    assert!(near(&row[18..22], &[1.0, -0.5, -0.5, 4.0]), "{row:?}");
+    assert_eq!(&ego.spatial[42..], &[PAD; 42][..], "padding rows stay padding");
+}
+
+#[test]
+fn ego_frame_network_is_invariant_to_rotating_the_world() {
+    // The same scene turned about the origin by φ: positions, velocity, heading, pedestrian offsets
+    // and covariances all rotate. An ego-frame policy sees one input; the authors' world axes do not.
+    let scene = |phi: f32| {
+        let (c, s) = (phi.cos(), phi.sin());
+        let r = |x: f32, y: f32| [c * x - s * y, s * x + c * y];
+        let cov = |[a, b, _, d]: [f32; 4]| {
+            let xx = c * c * a - 2.0 * c * s * b + s * s * d;
+            let yy = s * s * a + 2.0 * c * s * b + c * c * d;
+            let xy = (c * c - s * s) * b + c * s * (a - d);
+            [xx, xy, xy, yy]
+        };
+        let ([vx, vy], [px, py], [gx, gy]) = (r(1.5, 0.5), r(40.0, 20.0), r(48.0, 23.0));
+        let robot = vec![vx, vy, px, py, 1.0, gx, gy, 4.1667, 0.3 + phi];
+        let mut spatial = Vec::new();
+        for (dx, dy) in [(2.0f32, 1.0f32), (-4.0, 6.0)] {
+            let mut row = uaw_row(dx, dy, [0.8, 0.2, 0.2, 0.3]);
+            for k in [0].into_iter().chain((6..18).step_by(2)) {
+                [row[k], row[k + 1]] = r(row[k], row[k + 1]);
+            }
+            for k in (18..42).step_by(4) {
+                let turned = cov([row[k], row[k + 1], row[k + 2], row[k + 3]]);
+                row[k..k + 4].copy_from_slice(&turned);
+            }
+            spatial.extend(row);
+        }
+        spatial.extend(vec![PAD; 42]);
+        ObsBatch::new(robot, spatial, vec![2], 3, 42)
+    };
+    let hidden = vec![0.0; 128];
+    let diff = |a: &ActOutput, b: &ActOutput| {
+        a.mean.iter().chain(&a.value).zip(b.mean.iter().chain(&b.value)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+    };
+    for (ego, invariant) in [(true, true), (false, false)] {
+        let net = PolicyConfig::fast(42).with_ego_frame(ego).init(5, &dev());
+        let base = net.act(&scene(0.0), &hidden, &[1.0], &dev());
+        for phi in [0.7f32, 2.5, -1.9] {
+            let d = diff(&base, &net.act(&scene(phi), &hidden, &[1.0], &dev()));
+            assert_eq!(d < 1e-4, invariant, "ego_frame = {ego}, φ = {phi}: max output change {d}");
+        }
+    }
+}
