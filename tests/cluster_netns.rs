@@ -37,6 +37,8 @@ struct Cluster {
     prefix: String,
     namespaces: Vec<String>,
     processes: Vec<Child>,
+    /// Mutual TLS on every link (see [`Cluster::enable_tls`]).
+    tls: bool,
 }
 
 impl Cluster {
@@ -46,7 +48,7 @@ impl Cluster {
         let dir = std::env::temp_dir().join(format!("crowdnav-cluster-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(dir.join("logs")).unwrap();
-        let mut c = Cluster { dir, subnet, prefix: format!("cn{}{tag}", std::process::id()), namespaces: vec![], processes: vec![] };
+        let mut c = Cluster { dir, subnet, prefix: format!("cn{}{tag}", std::process::id()), namespaces: vec![], processes: vec![], tls: false };
         let switch = c.add_namespace("sw");
         ip(&["-n", &switch, "link", "add", "br0", "type", "bridge", "forward_delay", "0"]);
         ip(&["-n", &switch, "link", "set", "br0", "up"]);
@@ -80,7 +82,38 @@ impl Cluster {
     }
 
     fn router_endpoint(&self) -> String {
-        format!("tcp/{}:7447", self.addr("router"))
+        format!("{}/{}:7447", if self.tls { "tls" } else { "tcp" }, self.addr("router"))
+    }
+
+    /// Certificates from the shipped `make-certs.sh` (the router's names its address) and the
+    /// shipped zenoh files in `DIR/zenoh/`, their `/etc/crowdnav/tls/` paths pointed at them, plus
+    /// `no-client-cert.json5`: the CA only, as a client outside the cluster would have.
+    fn enable_tls(&mut self) {
+        let deploy = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("deploy/cluster");
+        let certs = self.dir.join("tls");
+        let out = Command::new("sh").arg(deploy.join("make-certs.sh")).arg(&certs).arg(self.addr("router")).output().expect("cannot run sh");
+        assert!(out.status.success(), "make-certs.sh failed (it needs openssl): {}", String::from_utf8_lossy(&out.stderr));
+        let zenoh = self.dir.join("zenoh");
+        std::fs::create_dir_all(&zenoh).unwrap();
+        let certs = format!("{}/", certs.display());
+        for name in ["router-acl.json5", "learner-tls.json5", "actor-tls.json5"] {
+            let text = std::fs::read_to_string(deploy.join("zenoh").join(name)).unwrap();
+            std::fs::write(zenoh.join(name), text.replace("/etc/crowdnav/tls/", &certs)).unwrap();
+        }
+        let ca_only = format!("{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{certs}ca.pem\" }} }} }} }}");
+        std::fs::write(zenoh.join("no-client-cert.json5"), ca_only).unwrap();
+        self.tls = true;
+    }
+
+    /// The zenoh file a process presents with TLS on: the learner's certificate for `learner`,
+    /// none for `intruder`, an actor's for everyone else.
+    fn zenoh_file(&self, name: &str) -> PathBuf {
+        let file = match name {
+            "learner" => "learner-tls.json5",
+            "intruder" => "no-client-cert.json5",
+            _ => "actor-tls.json5",
+        };
+        self.dir.join("zenoh").join(file)
     }
 
     fn log(&self, name: &str) -> PathBuf {
@@ -130,7 +163,8 @@ impl Cluster {
         names.iter().map(|p| format!("==> {} <==\n{}\n", p.display(), std::fs::read_to_string(p).unwrap_or_default())).collect()
     }
 
-    /// The run's config; every process reads the same one but for its `[zenoh]` section.
+    /// The run's config; every process reads the same one but for its `[zenoh]` section (with TLS
+    /// on, the certificate of [`Cluster::zenoh_file`]).
     fn config(&self, name: &str, mode: &str, extra_learner: &str) -> PathBuf {
         let key = self.dir.join("hmac.key");
         std::fs::write(&key, "a cluster test key, 32 bytes!!!\n").unwrap();
@@ -140,9 +174,10 @@ impl Cluster {
             format!(
                 "[run]\nname = \"{prefix}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = 2\nhmac_key_file = {key:?}\n\n\
                  [actor]\nenvs = {ENVS}\nconnect_timeout_s = 120\n\n[learner]\ncheckpoint_every = 2\n{extra_learner}\n\n\
-                 [ppo]\nsteps = {STEPS}\nepochs = 2\n\n[zenoh]\nmode = \"{mode}\"\nconnect = [\"{router}\"]\n",
+                 [ppo]\nsteps = {STEPS}\nepochs = 2\n\n[zenoh]\nmode = \"{mode}\"\nconnect = [\"{router}\"]\n{tls}",
                 prefix = self.prefix,
                 router = self.router_endpoint(),
+                tls = if self.tls { format!("config_file = {:?}\n", self.zenoh_file(name)) } else { String::new() },
             ),
         )
         .unwrap();
@@ -294,6 +329,64 @@ fn training_survives_a_router_restart() {
     }
     let m = c.metrics();
     assert!(m.windows(2).all(|w| w[1]["version"].as_u64() > w[0]["version"].as_u64()));
+}
+
+/// Mutual TLS and the router's access control with the shipped files (`make-certs.sh`,
+/// `zenoh/router-acl.json5`, `learner-tls.json5`, `actor-tls.json5`): training runs over TLS; a
+/// learner process holding only an actor's certificate (started first, so its weights and
+/// `weights/latest` answers would be there for the actors) reaches no actor and gets no rollout;
+/// a client without a certificate of the cluster's CA gets no session at all.
+#[test]
+fn tls_links_and_access_control_keep_a_rogue_learner_out() {
+    let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
+    let mut c = Cluster::new("s", 3);
+    c.enable_tls();
+    let router_toml = c.dir.join("router.toml");
+    let acl = c.dir.join("zenoh/router-acl.json5");
+    std::fs::write(&router_toml, format!("[zenoh]\nlisten = [\"{}\"]\nconfig_file = {acl:?}\n", c.router_endpoint())).unwrap();
+    let router = c.start("router", "router", &["router", "--config", router_toml.to_str().unwrap()]);
+
+    let rogue_cfg = c.config("rogue", "client", "");
+    let rogue_run = c.dir.join("rogue-run");
+    let rogue = c.start("actor0", "rogue", &["learner", "--config", rogue_cfg.to_str().unwrap(), "--run-dir", rogue_run.to_str().unwrap()]);
+    let t0 = Instant::now();
+    while c.router_sessions("router", "client") < 1 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the rogue learner never reached the router\n{}", c.all_logs());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    std::thread::sleep(Duration::from_secs(2)); // its version 0 is published
+    let intruder_cfg = c.config("intruder", "client", "");
+    let router_endpoint = c.router_endpoint();
+    let intruder = c.start(
+        "actor1",
+        "intruder",
+        &["actor", "--config", intruder_cfg.to_str().unwrap(), "--connect", &router_endpoint, "--actor-id", "intruder", "--index", "2"],
+    );
+
+    let updates = 4;
+    let learner = c.start_run(updates * PER_UPDATE, "");
+    c.wait_ok(learner, "learner", Duration::from_secs(600));
+    for i in 1..=2 {
+        c.wait_ok(learner + i, &format!("actor-{}", i - 1), Duration::from_secs(30));
+    }
+    let m = c.metrics();
+    assert_eq!(m.len(), updates as usize, "{}", c.all_logs());
+    for (i, line) in m.iter().enumerate() {
+        assert_eq!(line["version"], i as u64 + 1);
+        assert_eq!(line["rejected"], 0, "no actor followed the rogue's weights\n{}", c.all_logs());
+    }
+    let rogue_metrics = std::fs::read_to_string(rogue_run.join("metrics.jsonl")).unwrap_or_default();
+    assert!(rogue_metrics.is_empty(), "rollouts reached the rogue learner:\n{rogue_metrics}");
+    assert!(c.processes[rogue].try_wait().unwrap().is_none(), "the rogue learner should still be waiting\n{}", c.all_logs());
+    match c.processes[intruder].try_wait().unwrap() {
+        None => {}
+        Some(status) => assert!(!status.success(), "the intruder ran to success\n{}", c.all_logs()),
+    }
+    // The learner, the rogue and actor-0 as clients, actor-1 as a peer; never the intruder.
+    assert_eq!(c.router_sessions("router", "client"), 3, "{}", c.all_logs());
+    assert_eq!(c.router_sessions("router", "peer"), 1, "{}", c.all_logs());
+    c.signal(router, libc::SIGTERM);
+    c.wait_ok(router, "router", Duration::from_secs(10));
 }
 
 /// The deployment files a cluster is set up from agree with each other (no namespaces needed).

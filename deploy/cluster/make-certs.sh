@@ -1,12 +1,12 @@
 #!/bin/sh
 # Makes a private CA and the certificates of a TLS cluster (zenoh/*-tls.json5, router-acl.json5):
-#   router.pem   server certificate for the router's DNS name(s)
+#   router.pem   server certificate for the router's DNS name(s) or IP address(es)
 #   learner.pem  client certificate, common name crowdnav-learner
 #   actor.pem    client certificate, common name crowdnav-actor (shared by all actors)
-# Usage: ./make-certs.sh OUT_DIR [ROUTER_DNS_NAME ...]   (default name: crowdnav-router)
+# Usage: ./make-certs.sh OUT_DIR [ROUTER_NAME_OR_IP ...]   (default name: crowdnav-router)
 # Copy OUT_DIR to /etc/crowdnav/tls on every machine; ca-key.pem stays with whoever signs.
 set -eu
-out=${1:?usage: make-certs.sh OUT_DIR [ROUTER_DNS_NAME ...]}
+out=${1:?usage: make-certs.sh OUT_DIR [ROUTER_NAME_OR_IP ...]}
 shift
 [ $# -gt 0 ] || set -- crowdnav-router
 mkdir -p "$out"
@@ -26,7 +26,16 @@ sign() {
   rm "$1.csr" "$1.ext"
 }
 
-sans=$(printf 'DNS:%s,' "$@")
+# An address (digits and dots, or anything with a colon) is an IP SAN, the rest DNS names: the
+# name a client dials in `tls/NAME:7447` must be one of them.
+sans=
+for n in "$@"; do
+  case "$n" in
+    *:*) sans="${sans}IP:$n," ;;
+    *[!0-9.]*) sans="${sans}DNS:$n," ;;
+    *) sans="${sans}IP:$n," ;;
+  esac
+done
 sign router "$1" "subjectAltName=${sans%,}
 extendedKeyUsage=serverAuth"
 sign learner crowdnav-learner "extendedKeyUsage=clientAuth"

@@ -63,7 +63,7 @@ impl ZenohConfig {
             // Without the link compiled in, zenoh would only say the protocol is unsupported.
             anyhow::ensure!(
                 cfg!(feature = "tls") || !e.starts_with("tls/"),
-                "config field `zenoh.listen/connect`: `{e}` needs TLS; build with `cargo build --release --features tls`"
+                "config field `zenoh.listen/connect`: `{e}` needs TLS, which this binary was built without; rebuild with the default features (or `--features tls`)"
             );
         }
         Ok(())

@@ -20,7 +20,7 @@ data:
     listen = ["tcp/0.0.0.0:7447"]   # the only port the cluster needs open (clients dial out to it)
     connect = []                    # other routers, for a mesh of routers (e.g. one per site)
     multicast_scouting = false      # explicit endpoints only; nothing is discovered on the LAN
-    # A zenoh JSON5 file for TLS and access control (build with `--features tls`):
+    # A zenoh JSON5 file for TLS and access control:
     # config_file = "/etc/crowdnav/zenoh/router-acl.json5"
   learner.toml: |
     # crowdnav learner of a multi-machine run: PPO on one machine, actors elsewhere, all connected to
@@ -59,7 +59,7 @@ data:
     mode = "client"           # client: everything goes through the router; peer also works
     connect = ["tcp/crowdnav-router:7447"]
     multicast_scouting = false
-    # TLS instead (build with `--features tls`; the file holds the certificates):
+    # TLS instead (the file holds the certificates):
     # connect = ["tls/crowdnav-router:7447"]
     # config_file = "/etc/crowdnav/zenoh/learner-tls.json5"
   actor.toml: |
@@ -99,6 +99,6 @@ data:
     mode = "client"           # client: everything goes through the router; peer also works
     connect = ["tcp/crowdnav-router:7447"]
     multicast_scouting = false
-    # TLS instead (build with `--features tls`; the file holds the certificates):
+    # TLS instead (the file holds the certificates):
     # connect = ["tls/crowdnav-router:7447"]
     # config_file = "/etc/crowdnav/zenoh/actor-tls.json5"
