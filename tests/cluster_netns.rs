@@ -207,6 +207,24 @@ impl Cluster {
         learner
     }
 
+    /// Waits for the learner of [`Cluster::start_run`] to exit after `updates` updates and for its
+    /// `stop` to end both actors (it reaches them through the router); every update made one
+    /// version of PER_UPDATE steps and every chunk was admitted. Returns the metrics lines.
+    fn finish_run(&mut self, learner: usize, updates: u64) -> Vec<serde_json::Value> {
+        self.wait_ok(learner, "learner", Duration::from_secs(600));
+        for i in 1..=2 {
+            self.wait_ok(learner + i, &format!("actor-{}", i - 1), Duration::from_secs(30));
+        }
+        let m = self.metrics();
+        assert_eq!(m.len(), updates as usize, "{}", self.all_logs());
+        for (i, line) in m.iter().enumerate() {
+            assert_eq!(line["version"], i as u64 + 1);
+            assert_eq!(line["env_steps"], PER_UPDATE * (i as u64 + 1));
+            assert_eq!(line["rejected"], 0, "a chunk did not cross the router intact, signed and current\n{}", self.all_logs());
+        }
+        m
+    }
+
     fn metrics(&self) -> Vec<serde_json::Value> {
         std::fs::read_to_string(self.dir.join("run/metrics.jsonl"))
             .unwrap_or_default()
@@ -259,21 +277,9 @@ fn learner_and_actors_on_separate_hosts_train_through_a_router() {
     let updates = 6;
     let t0 = Instant::now();
     let learner = c.start_run(updates * PER_UPDATE, "");
-    c.wait_ok(learner, "learner", Duration::from_secs(600));
+    let m = c.finish_run(learner, updates);
     let wall = t0.elapsed().as_secs_f64();
-    // The learner's `stop` reaches both actors through the router.
-    for i in 1..=2 {
-        c.wait_ok(learner + i, &format!("actor-{}", i - 1), Duration::from_secs(30));
-    }
-
-    let m = c.metrics();
-    assert_eq!(m.len(), updates as usize, "{}", c.all_logs());
-    for (i, line) in m.iter().enumerate() {
-        assert_eq!(line["version"], i as u64 + 1);
-        assert_eq!(line["env_steps"], PER_UPDATE * (i as u64 + 1));
-        assert_eq!(line["rejected"], 0, "every chunk crossed the router intact and signed");
-        assert!(line["policy_loss"].as_f64().unwrap().is_finite());
-    }
+    assert!(m.iter().all(|line| line["policy_loss"].as_f64().unwrap().is_finite()));
     let run = c.dir.join("run");
     assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap().trim(), format!("{updates:08}"));
     assert!(run.join(format!("checkpoints/{updates:08}/model.bpk")).is_file());
@@ -286,7 +292,7 @@ fn learner_and_actors_on_separate_hosts_train_through_a_router() {
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(c.dir.join("logs/learner.out")).unwrap()).unwrap();
     eprintln!(
         "cluster_netns: {} env steps/s steady state ({steps} steps in {secs:.2} s, updates 2..{updates}); \
-         learner summary {:.1} env steps/s; {:.1} s from learner start to exit",
+         learner summary {:.1} env steps/s; {:.1} s from learner start to the run's end",
         (steps as f64 / secs).round(),
         summary["env_steps_per_s"].as_f64().unwrap(),
         wall
@@ -365,16 +371,8 @@ fn tls_links_and_access_control_keep_a_rogue_learner_out() {
 
     let updates = 4;
     let learner = c.start_run(updates * PER_UPDATE, "");
-    c.wait_ok(learner, "learner", Duration::from_secs(600));
-    for i in 1..=2 {
-        c.wait_ok(learner + i, &format!("actor-{}", i - 1), Duration::from_secs(30));
-    }
-    let m = c.metrics();
-    assert_eq!(m.len(), updates as usize, "{}", c.all_logs());
-    for (i, line) in m.iter().enumerate() {
-        assert_eq!(line["version"], i as u64 + 1);
-        assert_eq!(line["rejected"], 0, "no actor followed the rogue's weights\n{}", c.all_logs());
-    }
+    // A chunk made under the rogue's weights would be rejected as stale.
+    c.finish_run(learner, updates);
     let rogue_metrics = std::fs::read_to_string(rogue_run.join("metrics.jsonl")).unwrap_or_default();
     assert!(rogue_metrics.is_empty(), "rollouts reached the rogue learner:\n{rogue_metrics}");
     assert!(c.processes[rogue].try_wait().unwrap().is_none(), "the rogue learner should still be waiting\n{}", c.all_logs());
