@@ -167,7 +167,10 @@ impl Cluster {
     /// on, the certificate of [`Cluster::zenoh_file`]).
     fn config(&self, name: &str, mode: &str, extra_learner: &str) -> PathBuf {
         let key = self.dir.join("hmac.key");
-        std::fs::write(&key, "a cluster test key, 32 bytes!!!\n").unwrap();
+        // Written once: rewriting it would truncate the file under a process that is reading it.
+        if !key.exists() {
+            std::fs::write(&key, "a cluster test key, 32 bytes!!!\n").unwrap();
+        }
         let path = self.dir.join(format!("{name}.toml"));
         std::fs::write(
             &path,
