@@ -254,14 +254,13 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
             .collect(),
     );
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
-    let mut sorted = rounds_ms.clone();
-    sorted.sort_by(f64::total_cmp);
+    let max_ms = rounds_ms.iter().copied().fold(f64::MIN, f64::max);
     Ok(BroadcastReport {
         network: "paper",
         bytes: blob.len(),
         receivers: b.weight_receivers,
-        median_ms: sorted[sorted.len() / 2],
-        max_ms: *sorted.last().expect("at least one round"),
+        median_ms: median(rounds_ms.clone()),
+        max_ms,
         sha256_ms,
         hash_floor_ms: sha256_ms * (1.0 + b.weight_receivers as f64 / cores),
         rounds_ms,
