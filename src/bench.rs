@@ -54,6 +54,10 @@ pub struct IngestArgs {
     /// Weight broadcasts to time.
     #[arg(long, default_value_t = 5)]
     rounds: usize,
+    /// The chunk MAC and weights digest, as `[run] integrity`: sha256 (HMAC-SHA256 / SHA-256, the
+    /// default) or blake3 (keyed BLAKE3 / BLAKE3).
+    #[arg(long, default_value = "sha256")]
+    integrity: crowdnav_proto::Integrity,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -133,6 +137,7 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
         seconds: a.seconds,
         weight_receivers: a.receivers,
         weight_rounds: a.rounds,
+        integrity: a.integrity,
     })?;
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&r)?),
@@ -149,8 +154,8 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
                         format!("median {:.1} ms, max {:.1} ms", r.weights.median_ms, r.weights.max_ms),
                     ],
                     vec![
-                        "sha256 of the blob / hashing floor".into(),
-                        format!("{:.1} ms / {:.1} ms", r.weights.sha256_ms, r.weights.hash_floor_ms),
+                        format!("{} of the blob / hashing floor", r.integrity.name()),
+                        format!("{:.1} ms / {:.1} ms", r.weights.digest_ms, r.weights.hash_floor_ms),
                     ],
                 ],
             );

@@ -83,9 +83,13 @@ pub struct RunSettings {
     pub predictor: Option<String>,
     /// Dropout of the predictor at inference: on (the authors'), seeded, off.
     pub predictor_dropout: crowdnav_predictor::DropoutMode,
-    /// A file holding the run's shared key: actors sign rollout chunks (HMAC-SHA256) and the
-    /// learner rejects unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
+    /// A file holding the run's shared key: actors sign rollout chunks and the learner rejects
+    /// unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
     pub hmac_key_file: Option<PathBuf>,
+    /// What signs rollout chunks and checks weights: `sha256` (HMAC-SHA256 and SHA-256, the
+    /// default) or `blake3` (ours: keyed BLAKE3 and BLAKE3, several times faster on CPUs without
+    /// SHA extensions). Learner and actors must agree: a mismatch shows as `unauthenticated`.
+    pub integrity: crowdnav_proto::Integrity,
     /// The policy's input frame: `world` (the authors'), `goal-relative` or `ego` (ours).
     pub robot_input: RobotInput,
 }
@@ -111,13 +115,19 @@ impl Default for RunSettings {
             predictor: None,
             predictor_dropout: crowdnav_predictor::DropoutMode::On,
             hmac_key_file: None,
+            integrity: crowdnav_proto::Integrity::Sha256,
             robot_input: RobotInput::World,
         }
     }
 }
 
-/// The run's shared rollout key: `CROWDNAV_HMAC_KEY`, else `[run].hmac_key_file`, else none.
-fn hmac_key(run: &RunSettings) -> anyhow::Result<Option<Vec<u8>>> {
+/// The run's shared rollout key: `CROWDNAV_HMAC_KEY`, else `[run].hmac_key_file`, else none;
+/// for `[run].integrity`'s MAC.
+fn chunk_key(run: &RunSettings) -> anyhow::Result<Option<crowdnav_proto::ChunkKey>> {
+    Ok(shared_secret(run)?.map(|s| crowdnav_proto::ChunkKey::new(run.integrity, &s)))
+}
+
+fn shared_secret(run: &RunSettings) -> anyhow::Result<Option<Vec<u8>>> {
     if let Some(k) = std::env::var_os("CROWDNAV_HMAC_KEY") {
         return Ok(Some(k.into_encoded_bytes()));
     }
@@ -259,7 +269,8 @@ fn learner_run(cfg: &Config, toml_text: String, run_dir: PathBuf, steps: Option<
         resume,
         stop,
         progress,
-        hmac_key: hmac_key(&cfg.run)?,
+        chunk_key: chunk_key(&cfg.run)?,
+        integrity: cfg.run.integrity,
     })
 }
 
@@ -306,7 +317,7 @@ pub fn replay(args: ReplayArgs, data: Option<&Path>) -> anyhow::Result<()> {
         policy: cfg.run.policy_config(cfg.env.features_per_pedestrian()),
         settings: cfg.learner.clone(),
         zenoh: cfg.zenoh.clone(),
-        hmac_key: hmac_key(&cfg.run)?,
+        chunk_key: chunk_key(&cfg.run)?,
         stop: install_stop_handler(),
     })?;
     println!("{}", serde_json::to_string_pretty(&stats)?);
@@ -348,7 +359,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
         settings: cfg.actor.clone(),
         sync: cfg.learner.max_policy_lag == 0,
         stop: install_stop_handler(),
-        hmac_key: hmac_key(&cfg.run)?,
+        chunk_key: chunk_key(&cfg.run)?,
     })
 }
 

@@ -113,6 +113,9 @@ fn bad_config_names_the_field_and_the_allowed_values() {
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "v_max");
     std::fs::write(&bad, "[env]\ntime_step = 0.25\n").unwrap();
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "env.time_step");
+    std::fs::write(&bad, "[run]\nintegrity = \"md5\"\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "unknown variant `md5`, expected `sha256` or `blake3`");
+    fails_with(&["bench", "ingest", "--integrity", "md5"], "allowed values: sha256, blake3");
     fails_with(&["eval", "--planner", "goal-seek", "--speed-fraction", "3"], "--speed-fraction");
     fails_with(&["eval", "--planner", "teleport"], "invalid value 'teleport'");
     std::fs::remove_dir_all(dir).ok();

@@ -1,7 +1,8 @@
 //! End-to-end over gRPC, with real processes on loopback: a learner serving `[learner]
 //! grpc_listen` and two actors with `transport = "grpc"` train; meanwhile `crowdnav status`,
 //! `crowdnav checkpoint list|pull` and `crowdnav eval --checkpoint grpc://…` talk to the same
-//! server, and a client without the token is refused with a message saying what to do.
+//! server, and a client without the token is refused with a message saying what to do. Chunks
+//! and weights are checked with BLAKE3 here (`[run] integrity = "blake3"`).
 
 mod common;
 
@@ -43,10 +44,13 @@ fn actors_train_over_grpc_and_the_cli_lists_pulls_and_evaluates_its_checkpoints(
     let url = format!("http://127.0.0.1:{grpc_port}");
     let learner_section = format!("checkpoint_every = 2\ngrpc_listen = \"127.0.0.1:{grpc_port}\"\ngrpc_token_file = {token:?}");
     let cfg = common::config(&dir, "grpc", 2, &learner_section);
-    // The actors' side of the same file: the transport, the learner's URL and the token.
+    // The actors' side of the same file: the transport, the learner's URL and the token. And
+    // keyed BLAKE3 / BLAKE3 for chunk MACs and weights digests (the zenoh tests keep SHA-256):
+    // nothing rejected below shows both sides agree.
     let text = std::fs::read_to_string(&cfg).unwrap();
     let actor_section = format!("[actor]\ntransport = \"grpc\"\nlearner_url = \"{url}\"\ngrpc_token_file = {token:?}\n");
-    std::fs::write(&cfg, text.replacen("[actor]\n", &actor_section, 1)).unwrap();
+    let text = text.replacen("[actor]\n", &actor_section, 1).replacen("[run]\n", "[run]\nintegrity = \"blake3\"\n", 1);
+    std::fs::write(&cfg, text).unwrap();
     let (cfg_s, run) = (cfg.to_str().unwrap(), dir.join("run"));
     let zenoh_listen = format!("tcp/127.0.0.1:{zenoh_port}");
 

@@ -109,8 +109,8 @@ pub struct ActorRun {
     /// Sync mode: wait for the next version after each chunk (exact on-policy PPO).
     pub sync: bool,
     pub stop: Arc<AtomicBool>,
-    /// Shared key: chunks are signed with HMAC-SHA256 when set.
-    pub hmac_key: Option<Vec<u8>>,
+    /// Shared key: chunks are signed (HMAC-SHA256 or keyed BLAKE3, as the key says) when set.
+    pub chunk_key: Option<crowdnav_proto::ChunkKey>,
 }
 
 /// Runs the actor until `stop` is set or the learner says stop.
@@ -140,12 +140,12 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
         let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
         env_steps += (a.steps * b) as u64;
         let version = held.version;
-        let mut msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
-        if let Some(key) = &a.hmac_key {
-            crowdnav_proto::sign_chunk(&mut msg, key);
-        }
+        let msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
+        let bytes = crowdnav_rpc::Bytes::from(match &a.chunk_key {
+            Some(key) => crowdnav_proto::encode_signed(msg, key),
+            None => msg.encode_to_vec(),
+        });
         sequence += 1;
-        let bytes = crowdnav_rpc::Bytes::from(msg.encode_to_vec());
         if unless_stopped(&rt, &stopped, link.send(&bytes)).transpose()?.is_none() {
             break;
         }
@@ -329,7 +329,7 @@ impl Chunk {
             next_values: Some(Tensor::from_f32(&[b], &self.next_values)),
             hidden: Some(Tensor::from_f32(&[b, hidden], &self.hidden0)),
             episodes: self.episodes,
-            hmac: Default::default(),
+            mac: Default::default(),
             bootstrap_robot: boot.as_ref().map(|(r, _, _)| Tensor::from_f32(&[b, 9], r)),
             bootstrap_spatial: boot.as_ref().map(|(_, s, _)| Tensor::from_f32(&[b, slots, d], s)),
             bootstrap_visible: boot.as_ref().map(|(_, _, v)| Tensor::from_f32(&[b], v)),

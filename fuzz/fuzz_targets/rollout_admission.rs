@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
-use crowdnav_fuzz::{KEY, config, expect_admit, take_and_check};
+use crowdnav_fuzz::{config, expect_admit, key, take_and_check};
 use crowdnav_proto::{Message, RolloutChunk};
 use crowdnav_replay::{Reject, ReplayStore};
 use libfuzzer_sys::fuzz_target;
@@ -35,7 +35,7 @@ fuzz_target!(|data: &[u8]| {
     }
     if first.is_ok() {
         let c = decoded.as_ref().expect("an admitted chunk decodes");
-        assert!(!signed || crowdnav_proto::verify_chunk(c, KEY), "admitted an unsigned chunk");
+        assert!(!signed || crowdnav_proto::verify_chunk(c, &key()), "admitted an unsigned chunk");
         // The very same bytes again are a replay.
         assert!(matches!(store.admit_bytes("fuzz", bytes), Err(Reject::Duplicate { .. })), "a replayed chunk was admitted");
     }
@@ -43,7 +43,7 @@ fuzz_target!(|data: &[u8]| {
     if signed && let Ok(mut c) = decoded {
         let mut other = ReplayStore::new(config(true));
         other.set_version(version);
-        crowdnav_proto::sign_chunk(&mut c, KEY);
+        crowdnav_proto::sign_chunk(&mut c, &key());
         let encoded = c.encode_to_vec();
         let got = other.admit_bytes("fuzz", &encoded);
         assert_eq!(got.is_ok(), expect_admit(&c, encoded.len(), true, version, &mut HashMap::new()), "signed: {got:?}");

@@ -9,8 +9,8 @@ use std::collections::HashMap;
 use std::sync::OnceLock;
 
 use arbitrary::{Result, Unstructured};
-use crowdnav_fuzz::{D, H, KEY, MAX_ENVS, MAX_SLOTS, SenderModel, T, check_rollout, config, expect_admit, take_and_check};
-use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
+use crowdnav_fuzz::{D, H, MAX_ENVS, MAX_SLOTS, SenderModel, T, check_rollout, config, expect_admit, key, take_and_check};
+use crowdnav_proto::{ChunkKey, EpisodeStats, Integrity, Message, RolloutChunk, Tensor};
 use crowdnav_replay::ReplayStore;
 use libfuzzer_sys::fuzz_target;
 
@@ -120,7 +120,7 @@ fn chunk(u: &mut Unstructured) -> Result<RolloutChunk> {
         next_values: tensor(u, &[b], Kind::Real, s)?,
         hidden: tensor(u, &[b, H], Kind::Real, s)?,
         episodes: Vec::new(),
-        hmac: Default::default(),
+        mac: Default::default(),
         bootstrap_robot: None,
         bootstrap_spatial: None,
         bootstrap_visible: None,
@@ -171,13 +171,13 @@ fn run(u: &mut Unstructured) -> Result<()> {
         if signed {
             match u.int_in_range(0u8..=9)? {
                 9 => {}                                                  // unsigned
-                8 => crowdnav_proto::sign_chunk(&mut c, b"another key"), // wrong key
+                8 => crowdnav_proto::sign_chunk(&mut c, &ChunkKey::new(Integrity::Sha256, b"another key")), // wrong key
                 7 => {
                     // Signed, then changed.
-                    crowdnav_proto::sign_chunk(&mut c, KEY);
+                    crowdnav_proto::sign_chunk(&mut c, &key());
                     c.sequence = c.sequence.wrapping_add(1);
                 }
-                _ => crowdnav_proto::sign_chunk(&mut c, KEY),
+                _ => crowdnav_proto::sign_chunk(&mut c, &key()),
             }
         }
         let mut bytes = c.encode_to_vec();

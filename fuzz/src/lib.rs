@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use crowdnav_proto::{RolloutChunk, Tensor};
+use crowdnav_proto::{ChunkKey, Integrity, RolloutChunk, Tensor};
 use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout};
 
 /// Rollout length T: small, so that valid chunks are within the fuzzer's reach.
@@ -22,7 +22,9 @@ pub const MAX_CHUNK_BYTES: usize = 8192;
 /// The async-mode lag the targets run with (sync mode is lag 0, a special case).
 pub const MAX_POLICY_LAG: u64 = 1;
 /// The run key in the signed half of the inputs.
-pub const KEY: &[u8] = b"crowdnav fuzz run key";
+pub fn key() -> ChunkKey {
+    ChunkKey::new(Integrity::Sha256, b"crowdnav fuzz run key")
+}
 
 /// The learner's admission config (learner/src/run.rs) with small shapes.
 pub fn config(signed: bool) -> AdmissionConfig {
@@ -35,7 +37,7 @@ pub fn config(signed: bool) -> AdmissionConfig {
         max_policy_lag: MAX_POLICY_LAG,
         max_envs: MAX_ENVS,
         capacity: 8,
-        hmac_key: signed.then(|| KEY.to_vec()),
+        chunk_key: signed.then(key),
     }
 }
 
@@ -117,7 +119,7 @@ pub fn expect_admit(c: &RolloutChunk, encoded_len: usize, signed: bool, version:
     if encoded_len > MAX_CHUNK_BYTES {
         return false;
     }
-    if signed && !crowdnav_proto::verify_chunk(c, KEY) {
+    if signed && !crowdnav_proto::verify_chunk(c, &key()) {
         return false;
     }
     let (t, b) = (c.steps as usize, c.envs as usize);

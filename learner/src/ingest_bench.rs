@@ -3,14 +3,15 @@
 //! chunks as fast as the transport takes them; the learner's ingest thread decodes, verifies,
 //! admits and hands them out in batches exactly as the learner loop does. Then the learner
 //! broadcasts a `paper`-network weights blob to N listening actor sessions, timing each round
-//! until every one of them holds the new version.
+//! until every one of them holds the new version. `integrity` picks the chunk MAC and weights
+//! digest, as `[run] integrity` does.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crowdnav_policy::PolicyConfig;
-use crowdnav_proto::{Message, RolloutChunk, Tensor};
+use crowdnav_proto::{ChunkKey, Integrity, RolloutChunk, Tensor};
 use crowdnav_replay::{AdmissionConfig, ReplayStore};
 use crowdnav_transport::{Keys, WeightsBroadcaster, WeightsListener, ZenohConfig};
 use serde::Serialize;
@@ -31,18 +32,21 @@ pub struct IngestBench {
     /// Actor sessions receiving each weights broadcast, and broadcasts timed.
     pub weight_receivers: usize,
     pub weight_rounds: usize,
+    pub integrity: Integrity,
 }
 
 #[derive(Debug, Serialize)]
 pub struct IngestReport {
     pub benchmark: &'static str,
+    /// The chunk MAC and weights digest measured.
+    pub integrity: Integrity,
     pub actors: usize,
     pub chunk_env_steps: usize,
     pub chunk_bytes: usize,
     pub seconds: f64,
     pub chunks_accepted: u64,
     pub rejected: u64,
-    /// Admitted env steps per second (decode + HMAC + validation + enqueue + batching).
+    /// Admitted env steps per second (decode + MAC + validation + enqueue + batching).
     pub env_steps_per_s: f64,
     pub megabytes_per_s: f64,
     pub weights: BroadcastReport,
@@ -57,14 +61,14 @@ pub struct BroadcastReport {
     pub rounds_ms: Vec<f64>,
     pub median_ms: f64,
     pub max_ms: f64,
-    /// One sha256 of the blob on this machine, ms (median of 5).
-    pub sha256_ms: f64,
+    /// One digest of the blob on this machine (the report's `integrity`), ms (median of 5).
+    pub digest_ms: f64,
     /// The hashing alone on the critical path: the learner's digest, then every receiver's
-    /// check shared over this machine's cores (`sha256_ms · (1 + receivers / cores)`), ms.
+    /// check shared over this machine's cores (`digest_ms · (1 + receivers / cores)`), ms.
     pub hash_floor_ms: f64,
 }
 
-const KEY: &[u8] = b"bench ingest shared key, 32 byte";
+const SECRET: &[u8] = b"bench ingest shared key, 32 byte";
 
 /// A chunk of the requested size with plausible values (every check of admission applies).
 fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
@@ -90,7 +94,7 @@ fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
         next_values: Some(f(&[n], 0.5)),
         hidden: Some(ramp(&[n, hidden])),
         episodes: vec![],
-        hmac: Default::default(),
+        mac: Default::default(),
         bootstrap_robot: Some(ramp(&[n, 9])),
         bootstrap_spatial: Some(ramp(&[n, s, d])),
         bootstrap_visible: Some(f(&[n], s as f32)),
@@ -128,23 +132,24 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
 
     // Synthetic actors: each re-signs and re-encodes its chunk with the next sequence number,
     // as a real actor does, and publishes with congestion control Block.
+    let key = ChunkKey::new(b.integrity, SECRET);
     let template = synthetic_chunk(b, paper.hidden);
-    let chunk_bytes = template.encoded_len();
+    let chunk_bytes = crowdnav_proto::encode_signed(template.clone(), &key).len();
     let stop = Arc::new(AtomicBool::new(false));
     let mut actor_threads = Vec::new();
     for i in 0..b.actors {
         let session = rt.block_on(crowdnav_transport::open(&loopback(Some(port))?))?;
         let id = format!("synthetic-{i}");
         let publisher = rt.block_on(crowdnav_transport::rollout_publisher(&session, &keys, &id))?;
-        let (handle, stop, mut chunk) = (rt.handle().clone(), stop.clone(), template.clone());
+        let (handle, stop, mut chunk, key) = (rt.handle().clone(), stop.clone(), template.clone(), key.clone());
         chunk.actor_id = id;
         actor_threads.push(std::thread::spawn(move || {
             let _session = session;
             let mut sequence = 0;
             while !stop.load(Ordering::Relaxed) {
                 chunk.sequence = sequence;
-                crowdnav_proto::sign_chunk(&mut chunk, KEY);
-                if handle.block_on(async { publisher.put(chunk.encode_to_vec()).await }).is_err() {
+                let bytes = crowdnav_proto::encode_signed(chunk.clone(), &key);
+                if handle.block_on(async { publisher.put(bytes).await }).is_err() {
                     break;
                 }
                 sequence += 1;
@@ -162,7 +167,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
         max_policy_lag: 0,
         max_envs: 4096,
         capacity: 64,
-        hmac_key: Some(KEY.to_vec()),
+        chunk_key: Some(key),
     });
     let mut start: Option<(Instant, u64)> = None;
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -197,6 +202,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     rt.block_on(async { learner.close().await.ok() });
     Ok(IngestReport {
         benchmark: "ingest",
+        integrity: b.integrity,
         actors: b.actors,
         chunk_env_steps: b.steps * b.envs,
         chunk_bytes,
@@ -212,7 +218,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
 /// Times `weight_rounds` broadcasts of the `paper` network to `weight_receivers` sessions.
 async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, port: u16, b: &IngestBench, paper: &PolicyConfig) -> anyhow::Result<BroadcastReport> {
     let blob = crowdnav_policy::to_bytes(&paper.init(1, &burn::tensor::Device::flex()))?;
-    let broadcaster = WeightsBroadcaster::new(learner, keys).await?;
+    let broadcaster = WeightsBroadcaster::new(learner, keys, b.integrity).await?;
     let mut receivers = Vec::new();
     for _ in 0..b.weight_receivers {
         let s = crowdnav_transport::open(&loopback(Some(port))?).await?;
@@ -244,11 +250,11 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let sha256_ms = median(
+    let digest_ms = median(
         (0..5)
             .map(|_| {
                 let t = Instant::now();
-                std::hint::black_box(crowdnav_proto::sha256(&blob));
+                std::hint::black_box(b.integrity.digest(&blob));
                 t.elapsed().as_secs_f64() * 1e3
             })
             .collect(),
@@ -261,8 +267,8 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
         receivers: b.weight_receivers,
         median_ms: median(rounds_ms.clone()),
         max_ms,
-        sha256_ms,
-        hash_floor_ms: sha256_ms * (1.0 + b.weight_receivers as f64 / cores),
+        digest_ms,
+        hash_floor_ms: digest_ms * (1.0 + b.weight_receivers as f64 / cores),
         rounds_ms,
     })
 }

@@ -28,7 +28,7 @@ pub struct ReplayRun {
     pub policy: PolicyConfig,
     pub settings: LearnerSettings,
     pub zenoh: ZenohConfig,
-    pub hmac_key: Option<Vec<u8>>,
+    pub chunk_key: Option<crowdnav_proto::ChunkKey>,
     pub stop: Arc<AtomicBool>,
 }
 
@@ -36,7 +36,7 @@ pub fn run(r: ReplayRun) -> anyhow::Result<ReplayStats> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let keys = Keys::new(&r.run)?;
     // Every version is inside the window: the learner checks it (see the module doc).
-    let mut limits = admission(&r.settings, r.steps, &r.policy, r.hmac_key.clone());
+    let mut limits = admission(&r.settings, r.steps, &r.policy, r.chunk_key.clone());
     limits.max_policy_lag = u64::MAX;
     let mut store = ReplayStore::new(limits);
     store.set_version(u64::MAX / 2);

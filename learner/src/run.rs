@@ -128,7 +128,7 @@ impl LearnerSettings {
 }
 
 /// What the learner (and a standalone replay service) admits: the run's shapes and limits.
-pub fn admission(settings: &LearnerSettings, steps: usize, policy: &PolicyConfig, hmac_key: Option<Vec<u8>>) -> AdmissionConfig {
+pub fn admission(settings: &LearnerSettings, steps: usize, policy: &PolicyConfig, chunk_key: Option<crowdnav_proto::ChunkKey>) -> AdmissionConfig {
     AdmissionConfig {
         steps,
         spatial_width: policy.spatial_width,
@@ -138,7 +138,7 @@ pub fn admission(settings: &LearnerSettings, steps: usize, policy: &PolicyConfig
         max_policy_lag: settings.max_policy_lag,
         max_envs: 4096,
         capacity: settings.ingest_capacity.max(1),
-        hmac_key,
+        chunk_key,
     }
 }
 
@@ -200,8 +200,10 @@ pub struct LearnerRun {
     pub resume: bool,
     pub stop: Arc<AtomicBool>,
     pub progress: bool,
-    /// Shared key: chunks without a valid HMAC are rejected.
-    pub hmac_key: Option<Vec<u8>>,
+    /// Shared key: chunks without a valid MAC are rejected.
+    pub chunk_key: Option<crowdnav_proto::ChunkKey>,
+    /// The digest weights are published with (and the MAC a shared key uses).
+    pub integrity: crowdnav_proto::Integrity,
 }
 
 /// What a finished (or stopped) run reached.
@@ -272,12 +274,12 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     if removed > 0 {
         tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
     }
-    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.policy, r.hmac_key.clone()));
+    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.policy, r.chunk_key.clone()));
     store.set_version(counters.version);
 
     let (session, broadcaster, subscriber) = rt.block_on(async {
         let session = crowdnav_transport::open(&r.zenoh).await?;
-        let b = WeightsBroadcaster::new(&session, &keys).await?;
+        let b = WeightsBroadcaster::new(&session, &keys, r.integrity).await?;
         let from = match r.settings.rollouts_from {
             RolloutsFrom::Actors => keys.all_rollouts(),
             RolloutsFrom::Replay => keys.all_admitted(),
@@ -294,7 +296,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
             std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
             let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
-            let hub = WeightsHub::new();
+            let hub = WeightsHub::new(r.integrity);
             let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
             let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
             tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());

@@ -28,10 +28,12 @@ pub enum WireError {
 impl Tensor {
     pub fn from_f32(shape: &[usize], values: &[f32]) -> Tensor {
         assert_eq!(shape.iter().product::<usize>(), values.len(), "tensor shape and data disagree");
-        let mut data = Vec::with_capacity(values.len() * 4);
-        for v in values {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
+        // The wire is little-endian f32: on such hosts, one copy of the memory.
+        let data = if cfg!(target_endian = "little") {
+            bytemuck::cast_slice::<f32, u8>(values).to_vec()
+        } else {
+            values.iter().flat_map(|v| v.to_le_bytes()).collect()
+        };
         Tensor { shape: shape.iter().map(|&d| d as u32).collect(), data: data.into() }
     }
 
@@ -42,7 +44,13 @@ impl Tensor {
         if want != self.data.len() {
             return Err(WireError::TensorSize { name, shape: self.shape.clone(), want, got: self.data.len() });
         }
-        Ok(self.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        let mut values = vec![0f32; self.data.len() / 4];
+        if cfg!(target_endian = "little") {
+            bytemuck::cast_slice_mut::<f32, u8>(&mut values).copy_from_slice(&self.data);
+        } else {
+            values.iter_mut().zip(self.data.chunks_exact(4)).for_each(|(v, b)| *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+        }
+        Ok(values)
     }
 
     pub fn dims(&self) -> Vec<usize> {
@@ -67,35 +75,174 @@ pub fn new_incarnation() -> u64 {
     t.as_nanos() as u64
 }
 
-/// sha256 through ring's assembly (≈ 1.7× the pure-Rust `sha2` crate on an AVX2 host without SHA
-/// extensions: 65–74 vs 116–129 ms per 10 MB): every actor hashes each `paper` weights blob it
-/// receives, and the learner every signed rollout chunk.
-pub fn sha256(bytes: &[u8]) -> Vec<u8> {
-    ring::digest::digest(&ring::digest::SHA256, bytes).as_ref().to_vec()
+/// What checks bytes on the wire (`[run] integrity`): the MAC of rollout chunks and the digest of
+/// weights blobs. `sha256` (HMAC-SHA256 and SHA-256, what the design names) is the default;
+/// `blake3` (ours: keyed BLAKE3 and BLAKE3, both 256-bit) is for CPUs where SHA-256 bounds ingest
+/// and broadcast — on an AVX-512 host without SHA extensions it hashes ≈ 10× faster.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Integrity {
+    #[default]
+    Sha256,
+    Blake3,
 }
 
-/// The encoding of a chunk with its `hmac` field empty: what the HMAC-SHA256 covers.
-fn unsigned_bytes(chunk: &RolloutChunk) -> Vec<u8> {
-    let mut unsigned = chunk.clone();
-    unsigned.hmac = Default::default();
-    unsigned.encode_to_vec()
+impl Integrity {
+    pub fn name(self) -> &'static str {
+        match self {
+            Integrity::Sha256 => "sha256",
+            Integrity::Blake3 => "blake3",
+        }
+    }
+
+    /// The 32-byte digest of `bytes` (SHA-256 through ring's assembly, or BLAKE3 with the widest
+    /// SIMD the CPU has).
+    pub fn digest(self, bytes: &[u8]) -> Vec<u8> {
+        match self {
+            Integrity::Sha256 => ring::digest::digest(&ring::digest::SHA256, bytes).as_ref().to_vec(),
+            Integrity::Blake3 => blake3::hash(bytes).as_bytes().to_vec(),
+        }
+    }
+
+    pub const ALL: [Integrity; 2] = [Integrity::Sha256, Integrity::Blake3];
+
+    fn wire(self) -> v1::Digest {
+        match self {
+            Integrity::Sha256 => v1::Digest::Sha256,
+            Integrity::Blake3 => v1::Digest::Blake3,
+        }
+    }
+
+    fn from_wire(value: i32) -> Option<Integrity> {
+        match v1::Digest::try_from(value).ok()? {
+            v1::Digest::Sha256 => Some(Integrity::Sha256),
+            v1::Digest::Blake3 => Some(Integrity::Blake3),
+        }
+    }
 }
 
-/// Signs a rollout chunk with the run's shared key (actors do this when a key is configured).
-pub fn sign_chunk(chunk: &mut RolloutChunk, key: &[u8]) {
-    let key = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, key);
-    chunk.hmac = ring::hmac::sign(&key, &unsigned_bytes(chunk)).as_ref().to_vec().into();
+impl std::str::FromStr for Integrity {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Integrity, String> {
+        Integrity::ALL.into_iter().find(|i| i.name() == s).ok_or_else(|| format!("`{s}`: allowed values: sha256, blake3"))
+    }
 }
 
-/// Whether a chunk carries a valid signature for `key` (constant-time comparison).
-pub fn verify_chunk(chunk: &RolloutChunk, key: &[u8]) -> bool {
-    let key = ring::hmac::Key::new(ring::hmac::HMAC_SHA256, key);
-    ring::hmac::verify(&key, &unsigned_bytes(chunk), &chunk.hmac).is_ok()
+/// A run's shared key for signing and checking rollout chunks with one `Integrity`'s MAC.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ChunkKey {
+    integrity: Integrity,
+    secret: Vec<u8>,
 }
 
-/// Splits a weights blob into chunks of at most `chunk_bytes`, each carrying the blob's sha256.
-pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<WeightsChunk> {
-    let digest = sha256(blob);
+impl std::fmt::Debug for ChunkKey {
+    // The secret stays out of logs and panics.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ChunkKey({}, {} bytes)", self.integrity.name(), self.secret.len())
+    }
+}
+
+impl ChunkKey {
+    pub fn new(integrity: Integrity, secret: &[u8]) -> ChunkKey {
+        ChunkKey { integrity, secret: secret.to_vec() }
+    }
+
+    pub fn integrity(&self) -> Integrity {
+        self.integrity
+    }
+
+    /// The MAC of the concatenation of `parts` (an encoded chunk around its cut-out `mac` field).
+    fn tag(&self, parts: &[&[u8]]) -> [u8; 32] {
+        match self.integrity {
+            Integrity::Sha256 => {
+                let mut ctx = ring::hmac::Context::with_key(&ring::hmac::Key::new(ring::hmac::HMAC_SHA256, &self.secret));
+                parts.iter().for_each(|p| ctx.update(p));
+                ctx.sign().as_ref().try_into().expect("HMAC-SHA256 is 32 bytes")
+            }
+            Integrity::Blake3 => {
+                // Keyed BLAKE3 takes a 32-byte key; any shared secret is turned into one.
+                let key = blake3::derive_key("crowdnav 2026-12 rollout chunk MAC", &self.secret);
+                let mut h = blake3::Hasher::new_keyed(&key);
+                parts.iter().for_each(|p| {
+                    h.update(p);
+                });
+                *h.finalize().as_bytes()
+            }
+        }
+    }
+}
+
+/// The field number of `RolloutChunk.mac` in `crowdnav.proto`.
+const MAC_FIELD: u64 = 19;
+
+/// Where the one top-level field `number` of an encoded message lies: `Ok(Some((the whole field,
+/// its value)))`, `Ok(None)` when absent, `Err` when the bytes do not parse as protobuf fields at
+/// the top level or carry the field twice (a writer of ours writes it once).
+fn only_field(bytes: &[u8], number: u64) -> Result<Option<(std::ops::Range<usize>, std::ops::Range<usize>)>, ()> {
+    use prost::encoding::decode_varint;
+    let mut rest = bytes;
+    let at = |rest: &[u8]| bytes.len() - rest.len();
+    let mut found = None;
+    while !rest.is_empty() {
+        let start = at(rest);
+        let key = decode_varint(&mut rest).map_err(|_| ())?;
+        let len = match key & 7 {
+            0 => {
+                decode_varint(&mut rest).map_err(|_| ())?;
+                0
+            }
+            1 => 8,
+            2 => usize::try_from(decode_varint(&mut rest).map_err(|_| ())?).map_err(|_| ())?,
+            5 => 4,
+            _ => return Err(()),
+        };
+        let value = at(rest)..at(rest).checked_add(len).filter(|&end| end <= bytes.len()).ok_or(())?;
+        rest = &bytes[value.end..];
+        if key >> 3 == number {
+            if found.is_some() || key & 7 != 2 {
+                return Err(());
+            }
+            found = Some((start..value.end, value));
+        }
+    }
+    Ok(found)
+}
+
+/// Encodes a chunk and signs it: the MAC covers the encoding without the `mac` field, which is
+/// then appended (one encoding, no copy of the chunk — actors do this for every chunk).
+pub fn encode_signed(mut chunk: RolloutChunk, key: &ChunkKey) -> Vec<u8> {
+    chunk.mac = Default::default();
+    // Room for the tag's 2-byte key, 1-byte length and 32 bytes: appending never reallocates.
+    let mut bytes = Vec::with_capacity(chunk.encoded_len() + 35);
+    chunk.encode(&mut bytes).expect("a Vec grows as needed");
+    let tag = key.tag(&[&bytes]);
+    prost::encoding::bytes::encode(MAC_FIELD as u32, &tag.to_vec(), &mut bytes);
+    bytes
+}
+
+/// Sets a chunk's `mac` (for callers that keep the message rather than its bytes).
+pub fn sign_chunk(chunk: &mut RolloutChunk, key: &ChunkKey) {
+    chunk.mac = Default::default();
+    chunk.mac = key.tag(&[&chunk.encode_to_vec()]).to_vec().into();
+}
+
+/// Whether encoded chunk bytes carry a valid MAC for `key`: computed over the bytes as they came,
+/// with the `mac` field cut out, so checking costs one pass of the MAC and no re-encoding.
+/// Comparison in constant time.
+pub fn verify_encoded(bytes: &[u8], key: &ChunkKey) -> bool {
+    let Ok(Some((field, value))) = only_field(bytes, MAC_FIELD) else { return false };
+    let tag = key.tag(&[&bytes[..field.start], &bytes[field.end..]]);
+    constant_time_eq::constant_time_eq(&tag, &bytes[value])
+}
+
+/// `verify_encoded` of a message, for callers holding it decoded.
+pub fn verify_chunk(chunk: &RolloutChunk, key: &ChunkKey) -> bool {
+    verify_encoded(&chunk.encode_to_vec(), key)
+}
+
+/// Splits a weights blob into chunks of at most `chunk_bytes`, each carrying the blob's digest.
+pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize, integrity: Integrity) -> Vec<WeightsChunk> {
+    let digest = integrity.digest(blob);
     let pieces: Vec<&[u8]> = if blob.is_empty() { vec![&[][..]] } else { blob.chunks(chunk_bytes.max(1)).collect() };
     let count = pieces.len() as u32;
     pieces
@@ -106,9 +253,10 @@ pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize) -> Vec<Weigh
             index: i as u32,
             count,
             total_bytes: blob.len() as u64,
-            sha256: digest.clone().into(),
+            digest: digest.clone().into(),
             data: p.to_vec().into(),
             learner_incarnation: 0,
+            digest_algorithm: integrity.wire().into(),
         })
         .collect()
 }
@@ -123,9 +271,10 @@ pub struct Weights {
     pub blob: std::sync::Arc<Vec<u8>>,
 }
 
-/// Reassembles weight chunks as they arrive (any order, duplicates ignored) and verifies the
-/// sha256; chunks of an older version than the one being assembled are dropped, unless they come
-/// from a new learner incarnation (a restarted learner), which starts the ordering afresh.
+/// Reassembles weight chunks as they arrive (any order, duplicates ignored), writing each piece
+/// straight to its place in the blob, and verifies the digest (by the algorithm the chunks
+/// declare); chunks of an older version than the one being assembled are dropped, unless they
+/// come from a new learner incarnation (a restarted learner), which starts the ordering afresh.
 #[derive(Debug, Default)]
 pub struct WeightsAssembler {
     /// The learner incarnation of the chunks being assembled and completed.
@@ -134,15 +283,22 @@ pub struct WeightsAssembler {
     version: Option<u64>,
     /// The newest version completed: its late duplicates and anything older are dropped.
     completed: Option<u64>,
-    /// Pieces received, by index: memory follows what arrived, not what a header claims.
-    parts: std::collections::BTreeMap<u32, prost::bytes::Bytes>,
+    /// The blob being assembled, `total` bytes. Zeroed by the allocator on demand (calloc), so
+    /// the memory touched follows the pieces that arrived, not what a header claims.
+    blob: Vec<u8>,
+    /// Indices of the pieces written into `blob`.
+    received: std::collections::BTreeSet<u32>,
+    /// Bytes in every piece but the last (the sender's piece size), once a piece has told.
+    piece_len: Option<u64>,
     count: u32,
-    /// Bytes held in `parts`, never above `total`.
-    held: u64,
     digest: Vec<u8>,
+    integrity: Integrity,
     total: u64,
     max_bytes: u64,
 }
+
+/// The field number of `WeightsChunk.data` in `crowdnav.proto`.
+const DATA_FIELD: u64 = 6;
 
 impl WeightsAssembler {
     /// `max_bytes` bounds the blob a sender can make us hold.
@@ -150,8 +306,25 @@ impl WeightsAssembler {
         WeightsAssembler { max_bytes, ..Default::default() }
     }
 
-    /// Adds a chunk; returns `(version, blob)` once a version is complete and verified.
+    /// Adds a decoded chunk; returns `(version, blob)` once a version is complete and verified.
     pub fn push(&mut self, c: WeightsChunk) -> Result<Option<(u64, Vec<u8>)>, WireError> {
+        self.push_piece(&c, &c.data)
+    }
+
+    /// Adds an encoded chunk, reading its data where it lies: the piece is copied once, into the
+    /// blob (decoding it into a `WeightsChunk` first would copy it twice).
+    pub fn push_encoded(&mut self, bytes: &[u8]) -> Result<Option<(u64, Vec<u8>)>, WireError> {
+        use prost::bytes::Buf;
+        let undecodable = |e: String| WireError::Decode(format!("weights chunk: {e}"));
+        let (header, data) = match only_field(bytes, DATA_FIELD).map_err(|()| undecodable("not one `data` field".into()))? {
+            Some((field, value)) => (WeightsChunk::decode(bytes[..field.start].chain(&bytes[field.end..])), &bytes[value]),
+            None => (WeightsChunk::decode(bytes), &[][..]),
+        };
+        self.push_piece(&header.map_err(|e| undecodable(e.to_string()))?, data)
+    }
+
+    /// `push` with the piece's bytes apart from the rest of its chunk (whose `data` is ignored).
+    fn push_piece(&mut self, c: &WeightsChunk, data: &[u8]) -> Result<Option<(u64, Vec<u8>)>, WireError> {
         // Every piece holds at least one byte (one empty piece for an empty blob).
         if c.count == 0 || c.index >= c.count || c.total_bytes > self.max_bytes || u64::from(c.count) > c.total_bytes.max(1) {
             return Err(WireError::Weights(format!(
@@ -159,6 +332,8 @@ impl WeightsAssembler {
                 c.index, c.count, c.total_bytes, self.max_bytes
             )));
         }
+        let integrity = Integrity::from_wire(c.digest_algorithm)
+            .ok_or_else(|| WireError::Weights(format!("version {}: unknown digest algorithm {}", c.version, c.digest_algorithm)))?;
         if c.learner_incarnation != self.learner {
             *self = WeightsAssembler { learner: c.learner_incarnation, max_bytes: self.max_bytes, ..Default::default() };
         }
@@ -171,35 +346,51 @@ impl WeightsAssembler {
             _ => {
                 // A newer version replaces a half-assembled older one.
                 self.version = Some(c.version);
-                self.parts.clear();
-                self.held = 0;
+                self.blob = vec![0; c.total_bytes as usize];
+                self.received.clear();
+                self.piece_len = None;
                 self.count = c.count;
-                self.digest = c.sha256.to_vec();
+                self.digest = c.digest.to_vec();
+                self.integrity = integrity;
                 self.total = c.total_bytes;
             }
         }
-        if c.count != self.count || c.sha256.as_ref() != self.digest.as_slice() || c.total_bytes != self.total {
+        if c.count != self.count || c.digest.as_ref() != self.digest.as_slice() || integrity != self.integrity || c.total_bytes != self.total {
             return Err(WireError::Weights(format!("chunk {} of version {} disagrees with its siblings", c.index, c.version)));
         }
-        if self.parts.contains_key(&c.index) {
+        if self.received.contains(&c.index) {
             return Ok(None);
         }
-        if self.held + c.data.len() as u64 > self.total {
-            return Err(WireError::Weights(format!("chunk {} of version {} carries more than the announced {} bytes", c.index, c.version, self.total)));
-        }
-        self.held += c.data.len() as u64;
-        self.parts.insert(c.index, c.data);
-        if self.parts.len() < self.count as usize {
+        // Pieces are cut as `split_weights` cuts them: all of `piece_len` bytes but the last, which
+        // has 1 to `piece_len` (the empty blob: one empty piece).
+        let (n, len, total) = (u64::from(c.count), data.len() as u64, self.total);
+        let last = c.index + 1 == c.count;
+        let piece_len = match (n, last) {
+            (1, _) => Some(len).filter(|&l| l == total),
+            (_, true) => total.checked_sub(len).filter(|rest| len >= 1 && rest % (n - 1) == 0).map(|rest| rest / (n - 1)).filter(|&l| l >= len),
+            (_, false) => Some(len).filter(|&l| l >= 1 && (n - 1).checked_mul(l).is_some_and(|before_last| before_last < total && total - before_last <= l)),
+        };
+        let piece_len = match (piece_len, self.piece_len) {
+            (Some(l), None) => l,
+            (Some(l), Some(known)) if l == known => l,
+            _ => {
+                return Err(WireError::Weights(format!(
+                    "chunk {}/{} of version {} carries {len} bytes, which does not cut {total} bytes into {n} pieces like its siblings",
+                    c.index, c.count, c.version
+                )));
+            }
+        };
+        self.piece_len = Some(piece_len);
+        let at = (u64::from(c.index) * piece_len) as usize;
+        self.blob[at..at + data.len()].copy_from_slice(data);
+        self.received.insert(c.index);
+        if self.received.len() < self.count as usize {
             return Ok(None);
         }
-        self.held = 0;
-        let mut blob = Vec::with_capacity(self.total as usize);
-        for piece in std::mem::take(&mut self.parts).into_values() {
-            blob.extend_from_slice(&piece);
-        }
+        let blob = std::mem::take(&mut self.blob);
         let version = self.version.take().expect("set above");
-        if blob.len() as u64 != self.total || sha256(&blob) != self.digest {
-            return Err(WireError::Weights(format!("version {version}: reassembled blob fails its sha256")));
+        if self.integrity.digest(&blob) != self.digest {
+            return Err(WireError::Weights(format!("version {version}: reassembled blob fails its {} digest", self.integrity.name())));
         }
         self.completed = Some(version);
         Ok(Some((version, blob)))
@@ -233,7 +424,7 @@ mod tests {
     #[test]
     fn weights_reassemble_in_any_order_and_verify() {
         let blob: Vec<u8> = (0..10_000u32).map(|i| (i * 7 % 251) as u8).collect();
-        let mut chunks = split_weights(3, &blob, 4096);
+        let mut chunks = split_weights(3, &blob, 4096, Integrity::Sha256);
         assert_eq!(chunks.len(), 3);
         chunks.reverse();
         let mut a = WeightsAssembler::new(1 << 20);
@@ -247,17 +438,17 @@ mod tests {
         for v in [4, 5] {
             let next: Vec<u8> = blob.iter().map(|b| b.wrapping_add(v as u8)).collect();
             let mut got = None;
-            for c in split_weights(v, &next, 4096) {
+            for c in split_weights(v, &next, 4096, Integrity::Sha256) {
                 got = a.push(c).unwrap();
             }
             assert_eq!(got, Some((v, next)));
         }
         // Corruption is detected by the digest.
-        let mut c = split_weights(6, &blob, 1 << 20);
+        let mut c = split_weights(6, &blob, 1 << 20, Integrity::Sha256);
         c[0].data = vec![0u8; blob.len()].into();
         assert!(a.push(c.remove(0)).is_err());
         // Oversized claims are refused before allocating.
-        let mut big = split_weights(7, &blob, 4096).remove(0);
+        let mut big = split_weights(7, &blob, 4096, Integrity::Sha256).remove(0);
         big.total_bytes = 1 << 40;
         assert!(a.push(big).is_err());
     }
@@ -268,11 +459,42 @@ mod tests {
         let mut a = WeightsAssembler::new(256 << 20);
         let huge = WeightsChunk { count: u32::MAX, index: 0, total_bytes: 0, ..Default::default() };
         assert!(a.push(huge).is_err());
-        let mut c = split_weights(1, &[1u8; 100], 10);
+        let mut c = split_weights(1, &[1u8; 100], 10, Integrity::Sha256);
         c[0].data = vec![0u8; 200].into();
         assert!(a.push(c.remove(0)).is_err(), "a piece larger than the whole blob");
-        let mut pieces = split_weights(2, &[], 10);
+        let mut pieces = split_weights(2, &[], 10, Integrity::Sha256);
         assert_eq!(a.push(pieces.remove(0)).unwrap(), Some((2, vec![])), "the empty blob is one empty piece");
+    }
+
+    #[test]
+    fn encoded_chunks_assemble_like_decoded_ones_and_pieces_must_be_cut_evenly() {
+        let blob: Vec<u8> = (0..10_000u32).map(|i| (i * 31 % 251) as u8).collect();
+        for integrity in Integrity::ALL {
+            let mut a = WeightsAssembler::new(1 << 20);
+            let mut got = None;
+            // Any order: here the short last piece first, which tells the piece size.
+            for c in split_weights(1, &blob, 3000, integrity).into_iter().rev() {
+                got = a.push_encoded(&c.encode_to_vec()).unwrap();
+            }
+            assert_eq!(got, Some((1, blob.clone())), "{integrity:?}");
+        }
+        let mut a = WeightsAssembler::new(1 << 20);
+        assert_eq!(a.push_encoded(&split_weights(2, &[], 10, Integrity::Sha256)[0].encode_to_vec()).unwrap(), Some((2, vec![])));
+        assert!(a.push_encoded(&[0xff, 0xff]).is_err(), "garbage");
+        // Two `data` fields (a decoder would keep the last): refused.
+        let c = split_weights(3, &blob, 1 << 20, Integrity::Sha256).remove(0);
+        let mut twice = c.encode_to_vec();
+        prost::encoding::bytes::encode(DATA_FIELD as u32, &c.data, &mut twice);
+        assert!(a.push_encoded(&twice).is_err());
+        // Pieces of another size than their siblings', and a last piece longer than the others.
+        let pieces = split_weights(4, &blob, 4096, Integrity::Sha256);
+        assert_eq!(a.push(pieces[0].clone()).unwrap(), None);
+        let mut uneven = pieces[1].clone();
+        uneven.data = uneven.data.slice(..4000);
+        assert!(a.push(uneven).is_err());
+        let mut long_last = split_weights(5, &blob, 4096, Integrity::Sha256).remove(2);
+        long_last.data = vec![1u8; 5000].into();
+        assert!(a.push(long_last).is_err());
     }
 
     #[test]
@@ -280,7 +502,7 @@ mod tests {
         let blob = vec![7u8; 100];
         let mut a = WeightsAssembler::new(1 << 20);
         let from = |learner: u64, version: u64| {
-            let mut c = split_weights(version, &blob, 1 << 20).remove(0);
+            let mut c = split_weights(version, &blob, 1 << 20, Integrity::Sha256).remove(0);
             c.learner_incarnation = learner;
             c
         };
@@ -293,29 +515,83 @@ mod tests {
     }
 
     #[test]
-    fn signed_chunks_verify_and_tampering_is_detected() {
-        let mut c = RolloutChunk { actor_id: "a".into(), sequence: 3, rewards: Some(Tensor::from_f32(&[2], &[1.0, 2.0])), ..Default::default() };
-        assert!(!verify_chunk(&c, b"key"), "unsigned");
-        sign_chunk(&mut c, b"key");
-        assert_eq!(c.hmac.len(), 32);
-        assert!(verify_chunk(&c, b"key"));
-        assert!(!verify_chunk(&c, b"other key"));
-        let mut t = c.clone();
-        t.sequence = 4;
-        assert!(!verify_chunk(&t, b"key"));
-        // The signature survives the wire.
-        let back = RolloutChunk::decode(c.encode_to_vec().as_slice()).unwrap();
-        assert!(verify_chunk(&back, b"key"));
+    fn blake3_weights_verify_and_the_declared_digest_is_what_counts() {
+        let blob: Vec<u8> = (0..10_000u32).map(|i| (i * 13 % 251) as u8).collect();
+        let mut a = WeightsAssembler::new(1 << 20);
+        let mut got = None;
+        for c in split_weights(1, &blob, 4096, Integrity::Blake3) {
+            assert_eq!(c.digest.as_ref(), blake3::hash(&blob).as_bytes());
+            got = a.push(c).unwrap();
+        }
+        assert_eq!(got, Some((1, blob.clone())));
+        // A BLAKE3 digest relabelled as SHA-256 fails the check.
+        let mut c = split_weights(2, &blob, 1 << 20, Integrity::Blake3).remove(0);
+        c.digest_algorithm = v1::Digest::Sha256.into();
+        assert!(a.push(c).is_err());
+        // Siblings must agree on the algorithm, and an unknown one is refused.
+        let mut pieces = split_weights(3, &blob, 4096, Integrity::Blake3);
+        assert_eq!(a.push(pieces.remove(0)).unwrap(), None);
+        pieces[0].digest_algorithm = v1::Digest::Sha256.into();
+        assert!(a.push(pieces[0].clone()).is_err());
+        pieces[0].digest_algorithm = 7;
+        assert!(a.push(pieces.remove(0)).is_err());
+    }
+
+    fn keys(secret: &[u8]) -> [ChunkKey; 2] {
+        [ChunkKey::new(Integrity::Sha256, secret), ChunkKey::new(Integrity::Blake3, secret)]
     }
 
     #[test]
-    fn digests_are_standard_sha256_and_hmac_sha256() {
+    fn signed_chunks_verify_and_tampering_is_detected() {
+        let c = RolloutChunk { actor_id: "a".into(), sequence: 3, rewards: Some(Tensor::from_f32(&[2], &[1.0, 2.0])), bootstrap_visible: Some(Tensor::from_f32(&[1], &[4.0])), ..Default::default() };
+        for (key, other) in keys(b"key").into_iter().zip(keys(b"other key")) {
+            let name = key.integrity().name();
+            assert!(!verify_chunk(&c, &key), "{name}: unsigned");
+            // The two ways of signing: the mac field between fields 18 and 20, or appended.
+            let mut signed = c.clone();
+            sign_chunk(&mut signed, &key);
+            assert_eq!(signed.mac.len(), 32);
+            let appended = encode_signed(c.clone(), &key);
+            assert_eq!(RolloutChunk::decode(appended.as_slice()).unwrap(), signed, "{name}: same message, same tag");
+            for bytes in [signed.encode_to_vec(), appended] {
+                assert!(verify_encoded(&bytes, &key), "{name}");
+                assert!(!verify_encoded(&bytes, &other), "{name}: wrong secret");
+                // Every byte is covered: flip each one outside the tag.
+                let (field, _) = only_field(&bytes, MAC_FIELD).unwrap().unwrap();
+                for i in (0..bytes.len()).filter(|i| !field.contains(i)) {
+                    let mut t = bytes.clone();
+                    t[i] ^= 0x01;
+                    assert!(!verify_encoded(&t, &key), "{name}: byte {i} flipped");
+                }
+                // Two mac fields are ambiguous (a decoder keeps the last): refused.
+                let mut twice = bytes.clone();
+                twice.extend_from_slice(&bytes[field]);
+                assert!(!verify_encoded(&twice, &key), "{name}: two tags");
+            }
+            let mut t = signed.clone();
+            t.sequence = 4;
+            assert!(!verify_chunk(&t, &key));
+        }
+        // One algorithm's tag is not the other's.
+        let [sha, b3] = keys(b"key");
+        assert!(!verify_encoded(&encode_signed(c.clone(), &sha), &b3));
+        assert!(!verify_encoded(&encode_signed(c, &b3), &sha));
+        assert_eq!(format!("{sha:?}"), "ChunkKey(sha256, 3 bytes)", "the secret stays out of Debug");
+    }
+
+    #[test]
+    fn digests_and_macs_are_the_standard_ones() {
         let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
-        assert_eq!(hex(&sha256(b"abc")), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
-        // A default chunk encodes to no bytes: its signature is HMAC-SHA256("key", "").
+        assert_eq!(hex(&Integrity::Sha256.digest(b"abc")), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+        assert_eq!(hex(&Integrity::Blake3.digest(b"abc")), "6437b3ac38465133ffb63b75273a8db548c558465d79db03fd359c6cd5bd9d85");
+        // A default chunk encodes to no bytes: its tag is HMAC-SHA256("key", "") …
         let mut c = RolloutChunk::default();
-        sign_chunk(&mut c, b"key");
-        assert_eq!(hex(&c.hmac), "5d5d139563c95b5967b9bd9a8c9b233a9dedb45072794cd232dc1b74832607d0");
+        sign_chunk(&mut c, &ChunkKey::new(Integrity::Sha256, b"key"));
+        assert_eq!(hex(&c.mac), "5d5d139563c95b5967b9bd9a8c9b233a9dedb45072794cd232dc1b74832607d0");
+        // … or keyed BLAKE3 of "" under the key derived from the secret.
+        sign_chunk(&mut c, &ChunkKey::new(Integrity::Blake3, b"key"));
+        let derived = blake3::derive_key("crowdnav 2026-12 rollout chunk MAC", b"key");
+        assert_eq!(c.mac.as_ref(), blake3::keyed_hash(&derived, b"").as_bytes());
     }
 
     #[test]

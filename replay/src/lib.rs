@@ -30,8 +30,8 @@ pub struct AdmissionConfig {
     pub max_envs: usize,
     /// Chunks held at most; `is_full` tells the ingest loop to wait.
     pub capacity: usize,
-    /// The run's shared key: when set, every chunk must carry a valid HMAC-SHA256.
-    pub hmac_key: Option<Vec<u8>>,
+    /// The run's shared key: when set, every chunk must carry a valid MAC under it.
+    pub chunk_key: Option<crowdnav_proto::ChunkKey>,
 }
 
 /// One admitted chunk, decoded into flat arrays (shapes in the proto's comments).
@@ -207,8 +207,8 @@ impl ReplayStore {
             return Err(Reject::Oversized { bytes: bytes.len(), limit: self.cfg.max_chunk_bytes });
         }
         let c = RolloutChunk::decode(bytes).map_err(|e| Reject::Malformed(format!("undecodable: {e}")))?;
-        if let Some(key) = &self.cfg.hmac_key {
-            if !crowdnav_proto::verify_chunk(&c, key) {
+        if let Some(key) = &self.cfg.chunk_key {
+            if !crowdnav_proto::verify_encoded(bytes, key) {
                 return Err(Reject::Unauthenticated);
             }
         }
@@ -282,7 +282,8 @@ impl ReplayStore {
             ("bootstrap_visible", boot(|o| &o.visible)),
         ];
         for (name, v) in fields {
-            if v.iter().any(|x| !x.is_finite()) {
+            // Branch-free per block, so it vectorises (an early-exit `any` does not).
+            if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite())) {
                 return Err(Reject::NonFinite(name));
             }
         }

@@ -7,7 +7,7 @@ const D: usize = 2;
 const H: usize = 4;
 
 fn cfg() -> AdmissionConfig {
-    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4, hmac_key: None }
+    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4, chunk_key: None }
 }
 
 fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -> RolloutChunk {
@@ -32,7 +32,7 @@ fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -
         next_values: Some(f(&[b], 0.0)),
         hidden: Some(f(&[b, H], 0.0)),
         episodes: vec![],
-        hmac: Default::default(),
+        mac: Default::default(),
         bootstrap_robot: Some(f(&[b, 9], 0.5)),
         bootstrap_spatial: Some(f(&[b, s, D], 1.0)),
         bootstrap_visible: Some(f(&[b], 1.0)),
@@ -123,16 +123,26 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
 
 #[test]
 fn unsigned_or_badly_signed_chunks_are_refused_when_a_key_is_set() {
-    let mut s = ReplayStore::new(AdmissionConfig { hmac_key: Some(b"run key".to_vec()), ..cfg() });
-    let c = chunk("a", 1, 0, 0, 1);
-    assert_eq!(admit(&mut s, &c).unwrap_err().kind(), "unauthenticated");
-    let mut forged = c.clone();
-    crowdnav_proto::sign_chunk(&mut forged, b"guessed key");
-    assert_eq!(admit(&mut s, &forged).unwrap_err().kind(), "unauthenticated");
-    let mut signed = c.clone();
-    crowdnav_proto::sign_chunk(&mut signed, b"run key");
-    admit(&mut s, &signed).unwrap();
-    assert_eq!(s.stats().rejected["unauthenticated"], 2);
+    use crowdnav_proto::{ChunkKey, Integrity};
+    for integrity in Integrity::ALL {
+        let key = ChunkKey::new(integrity, b"run key");
+        let mut s = ReplayStore::new(AdmissionConfig { chunk_key: Some(key.clone()), ..cfg() });
+        let c = chunk("a", 1, 0, 0, 1);
+        assert_eq!(admit(&mut s, &c).unwrap_err().kind(), "unauthenticated");
+        let mut forged = c.clone();
+        crowdnav_proto::sign_chunk(&mut forged, &ChunkKey::new(integrity, b"guessed key"));
+        assert_eq!(admit(&mut s, &forged).unwrap_err().kind(), "unauthenticated");
+        // The right secret under the other algorithm (an actor with another `integrity`).
+        let other = Integrity::ALL.into_iter().find(|&i| i != integrity).unwrap();
+        let wrong_algorithm = crowdnav_proto::encode_signed(c.clone(), &ChunkKey::new(other, b"run key"));
+        assert_eq!(s.admit_bytes("a", &wrong_algorithm).unwrap_err().kind(), "unauthenticated");
+        // Signed as actors do (tag appended) and as a decoded message re-encoded (tag in place).
+        s.admit_bytes("a", &crowdnav_proto::encode_signed(c.clone(), &key)).unwrap();
+        let mut signed = chunk("a", 1, 1, 0, 1);
+        crowdnav_proto::sign_chunk(&mut signed, &key);
+        admit(&mut s, &signed).unwrap();
+        assert_eq!(s.stats().rejected["unauthenticated"], 3);
+    }
 }
 
 #[test]

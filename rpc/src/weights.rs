@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use crowdnav_proto::{WeightsAssembler, WeightsChunk, split_weights};
+use crowdnav_proto::{Integrity, WeightsAssembler, WeightsChunk, split_weights};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
@@ -34,25 +34,20 @@ struct Published {
 #[derive(Debug, Clone)]
 pub struct WeightsHub {
     incarnation: u64,
+    integrity: Integrity,
     latest: Arc<watch::Sender<Option<Arc<Published>>>>,
-}
-
-impl Default for WeightsHub {
-    fn default() -> Self {
-        WeightsHub::new()
-    }
 }
 
 impl WeightsHub {
     /// A hub with a fresh learner incarnation, stamped on every chunk: actors adopt a restarted
     /// learner's (lower) versions because the incarnation changed.
-    pub fn new() -> WeightsHub {
-        WeightsHub { incarnation: crowdnav_proto::new_incarnation(), latest: Arc::new(watch::channel(None).0) }
+    pub fn new(integrity: Integrity) -> WeightsHub {
+        WeightsHub { incarnation: crowdnav_proto::new_incarnation(), integrity, latest: Arc::new(watch::channel(None).0) }
     }
 
     /// Makes `blob` version `version` and wakes every subscriber (cheap; callable from sync code).
     pub fn publish(&self, version: u64, blob: &[u8]) {
-        let chunks = split_weights(version, blob, WEIGHT_CHUNK_BYTES)
+        let chunks = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
             .into_iter()
             .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c })
             .collect();

@@ -277,7 +277,8 @@ async fn next_weights(stream: &mut crowdnav_rpc::WeightsStream) -> crowdnav_rpc:
 
 #[tokio::test]
 async fn weights_subscribers_get_the_latest_then_every_version_in_order() {
-    let hub = crowdnav_rpc::WeightsHub::new();
+    // BLAKE3 digests here (the zenoh tests use SHA-256): the receiver follows what the chunks say.
+    let hub = crowdnav_rpc::WeightsHub::new(crowdnav_proto::Integrity::Blake3);
     let blob = |v: u64| -> Vec<u8> { (0..2_500_000u64).map(|i| ((i + v) % 256) as u8).collect() };
     hub.publish(0, &blob(0));
     let server = crowdnav_rpc::spawn(Services { weights: Some(hub.clone()), ..Default::default() }, local()).await.unwrap();

@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
-use crowdnav_proto::{Message, WeightsAssembler, WeightsChunk, split_weights};
+use crowdnav_proto::{Integrity, Message, WeightsAssembler, WeightsChunk, split_weights};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -42,11 +42,16 @@ pub struct ZenohConfig {
     /// what these fields do not cover: TLS certificates, access control, buffer sizes. The fields
     /// above override its mode and multicast scouting, and its endpoints when they list any.
     pub config_file: Option<PathBuf>,
+    /// Batches (64 KiB each) a link may queue for data-priority messages, 1–16 (this field
+    /// overrides the config file's). zenoh's default of 2 makes a publisher of large messages wait
+    /// on the link every 128 KiB; 16 (ours) cut the 8-actor weights broadcast of `bench ingest`
+    /// from about 160 to 115 ms here.
+    pub tx_queue_batches: usize,
 }
 
 impl Default for ZenohConfig {
     fn default() -> Self {
-        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None }
+        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None, tx_queue_batches: 16 }
     }
 }
 
@@ -56,6 +61,11 @@ impl ZenohConfig {
             matches!(self.mode.as_str(), "peer" | "client" | "router"),
             "config field `zenoh.mode`: `{}`, allowed values: peer, client, router",
             self.mode
+        );
+        anyhow::ensure!(
+            (1..=16).contains(&self.tx_queue_batches),
+            "config field `zenoh.tx_queue_batches`: {}, allowed values: 1 to 16",
+            self.tx_queue_batches
         );
         for e in self.listen.iter().chain(&self.connect) {
             e.parse::<zenoh::config::EndPoint>()
@@ -89,6 +99,7 @@ impl ZenohConfig {
             set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
         }
         set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
+        set(&mut c, "transport/link/tx/queue/size/data", self.tx_queue_batches.to_string())?;
         // Keep retrying the connect endpoints forever: actors may start before the learner, and
         // everyone may start before the router. The same endpoints are redialled (with
         // `connect/retry` backoff, 1 s doubling to 4 s) whenever an established session drops,
@@ -261,6 +272,7 @@ pub async fn send_stop(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<
 pub struct WeightsBroadcaster {
     /// This learner process's incarnation, stamped on every chunk.
     incarnation: u64,
+    integrity: Integrity,
     publisher: zenoh::pubsub::Publisher<'static>,
     /// The newest version's encoded pieces; shared (not copied) with each put and query reply.
     latest: Arc<Mutex<Vec<bytes::Bytes>>>,
@@ -268,7 +280,7 @@ pub struct WeightsBroadcaster {
 }
 
 impl WeightsBroadcaster {
-    pub async fn new(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<WeightsBroadcaster> {
+    pub async fn new(session: &zenoh::Session, keys: &Keys, integrity: Integrity) -> anyhow::Result<WeightsBroadcaster> {
         let publisher = session
             .declare_publisher(keys.weights())
             .congestion_control(CongestionControl::Block)
@@ -290,12 +302,12 @@ impl WeightsBroadcaster {
             })
             .await
             .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
-        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), publisher, latest, _queryable: queryable })
+        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), integrity, publisher, latest, _queryable: queryable })
     }
 
     /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
     pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<()> {
-        let chunks: Vec<bytes::Bytes> = split_weights(version, blob, WEIGHT_CHUNK_BYTES)
+        let chunks: Vec<bytes::Bytes> = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
             .into_iter()
             .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c }.encode_to_vec().into())
             .collect();
@@ -329,14 +341,7 @@ impl WeightsListener {
         let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
         let subscriber = session
             .declare_subscriber(keys.weights())
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                let chunk = match WeightsChunk::decode(bytes.as_ref()) {
-                    Ok(c) => c,
-                    Err(e) => return tracing::warn!("undecodable weights chunk: {e}"),
-                };
-                offer(&sink, &assembler, chunk);
-            })
+            .callback(move |sample| offer(&sink, &assembler, &sample.payload().to_bytes()))
             .await
             .map_err(|e| anyhow::anyhow!("declare weights subscriber: {e}"))?;
         Ok(WeightsListener { _subscriber: subscriber, rx, tx })
@@ -378,20 +383,18 @@ impl WeightsListener {
         let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
-                if let Ok(c) = WeightsChunk::decode(sample.payload().to_bytes().as_ref()) {
-                    offer(&self.tx, &assembler, c);
-                }
+                offer(&self.tx, &assembler, &sample.payload().to_bytes());
             }
         }
         Ok(())
     }
 }
 
-/// Feeds a chunk to an assembler and publishes a completed version if it is newer, or from
-/// another learner incarnation.
-fn offer(tx: &tokio::sync::watch::Sender<Option<Weights>>, assembler: &Mutex<WeightsAssembler>, chunk: WeightsChunk) {
+/// Feeds an encoded chunk to an assembler and publishes a completed version if it is newer, or
+/// from another learner incarnation.
+fn offer(tx: &tokio::sync::watch::Sender<Option<Weights>>, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
     let mut assembler = assembler.lock().expect("assembler lock");
-    let done = assembler.push(chunk);
+    let done = assembler.push_encoded(chunk);
     let learner = assembler.learner();
     drop(assembler);
     match done {
@@ -446,4 +449,21 @@ pub async fn chunk_subscriber(
         .with(zenoh::handlers::FifoChannel::new(capacity))
         .await
         .map_err(|e| anyhow::anyhow!("declare rollout subscriber: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tx_queue_reaches_zenoh_and_bad_values_name_the_field() {
+        let c = ZenohConfig::default().to_zenoh().unwrap();
+        assert_eq!(c.get_json("transport/link/tx/queue/size/data").unwrap(), "16");
+        let small = ZenohConfig { tx_queue_batches: 2, ..Default::default() }.to_zenoh().unwrap();
+        assert_eq!(small.get_json("transport/link/tx/queue/size/data").unwrap(), "2");
+        for bad in [0, 17] {
+            let err = ZenohConfig { tx_queue_batches: bad, ..Default::default() }.validate().unwrap_err().to_string();
+            assert!(err.contains("zenoh.tx_queue_batches") && err.contains("1 to 16"), "{err}");
+        }
+    }
 }
