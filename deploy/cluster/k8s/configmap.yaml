@@ -36,6 +36,7 @@ data:
     network = "paper"         # the authors' widths; "fast" for CPU-only actors
     actors = 4                # actor processes in the whole cluster: the learner waits for all of them
     hmac_key_file = "/etc/crowdnav/hmac.key"   # shared secret: unsigned or forged rollouts are rejected
+    integrity = "sha256"      # HMAC-SHA256 / SHA-256; "blake3" hashes ~10x faster where SHA-256 bounds ingest
 
     [env]
     prediction = "none"
@@ -76,6 +77,7 @@ data:
     network = "paper"         # the authors' widths; "fast" for CPU-only actors
     actors = 4                # actor processes in the whole cluster: the learner waits for all of them
     hmac_key_file = "/etc/crowdnav/hmac.key"   # shared secret: unsigned or forged rollouts are rejected
+    integrity = "sha256"      # HMAC-SHA256 / SHA-256; "blake3" hashes ~10x faster where SHA-256 bounds ingest
 
     [env]
     prediction = "none"
