@@ -283,8 +283,8 @@ pub struct WeightsAssembler {
     version: Option<u64>,
     /// The newest version completed: its late duplicates and anything older are dropped.
     completed: Option<u64>,
-    /// The blob being assembled, `total` bytes. Zeroed by the allocator on demand (calloc), so
-    /// the memory touched follows the pieces that arrived, not what a header claims.
+    /// The blob being assembled, up to the end of the furthest piece that arrived (a gap before it
+    /// is zeros until its piece comes): memory follows what arrived, not what a header claims.
     blob: Vec<u8>,
     /// Indices of the pieces written into `blob`.
     received: std::collections::BTreeSet<u32>,
@@ -346,7 +346,8 @@ impl WeightsAssembler {
             _ => {
                 // A newer version replaces a half-assembled older one.
                 self.version = Some(c.version);
-                self.blob = vec![0; c.total_bytes as usize];
+                // Address space only: pages are touched as pieces land.
+                self.blob = Vec::with_capacity(c.total_bytes as usize);
                 self.received.clear();
                 self.piece_len = None;
                 self.count = c.count;
@@ -382,7 +383,13 @@ impl WeightsAssembler {
         };
         self.piece_len = Some(piece_len);
         let at = (u64::from(c.index) * piece_len) as usize;
-        self.blob[at..at + data.len()].copy_from_slice(data);
+        // In order (zenoh delivers a publisher's pieces so) it is one append, nothing zeroed.
+        if at >= self.blob.len() {
+            self.blob.resize(at, 0);
+            self.blob.extend_from_slice(data);
+        } else {
+            self.blob[at..at + data.len()].copy_from_slice(data);
+        }
         self.received.insert(c.index);
         if self.received.len() < self.count as usize {
             return Ok(None);
