@@ -87,8 +87,8 @@ pub struct RunSettings {
     /// unsigned ones. `CROWDNAV_HMAC_KEY` overrides it.
     pub hmac_key_file: Option<PathBuf>,
     /// What signs rollout chunks and checks weights: `sha256` (HMAC-SHA256 and SHA-256, the
-    /// default) or `blake3` (ours: keyed BLAKE3 and BLAKE3, several times faster on CPUs without
-    /// SHA extensions). Learner and actors must agree: a mismatch shows as `unauthenticated`.
+    /// default) or `blake3` (ours: keyed BLAKE3 and BLAKE3, ≈ 10× faster on CPUs without SHA
+    /// extensions). Learner and actors must agree: a mismatch shows as `unauthenticated`.
     pub integrity: crowdnav_proto::Integrity,
     /// The policy's input frame: `world` (the authors'), `goal-relative` or `ego` (ours).
     pub robot_input: RobotInput,

@@ -88,6 +88,8 @@ pub enum Integrity {
 }
 
 impl Integrity {
+    pub const ALL: [Integrity; 2] = [Integrity::Sha256, Integrity::Blake3];
+
     pub fn name(self) -> &'static str {
         match self {
             Integrity::Sha256 => "sha256",
@@ -103,8 +105,6 @@ impl Integrity {
             Integrity::Blake3 => blake3::hash(bytes).as_bytes().to_vec(),
         }
     }
-
-    pub const ALL: [Integrity; 2] = [Integrity::Sha256, Integrity::Blake3];
 
     fn wire(self) -> v1::Digest {
         match self {
@@ -222,6 +222,7 @@ pub fn encode_signed(mut chunk: RolloutChunk, key: &ChunkKey) -> Vec<u8> {
 
 /// Sets a chunk's `mac` (for callers that keep the message rather than its bytes).
 pub fn sign_chunk(chunk: &mut RolloutChunk, key: &ChunkKey) {
+    // Cleared first: the tag covers the chunk without it.
     chunk.mac = Default::default();
     chunk.mac = key.tag(&[&chunk.encode_to_vec()]).to_vec().into();
 }

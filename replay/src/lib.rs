@@ -86,7 +86,7 @@ pub enum Reject {
     OldIncarnation { got: u64, current: u64 },
     #[error("sequence {got} already seen (last {last})")]
     Duplicate { got: u64, last: u64 },
-    #[error("missing or invalid HMAC (the run requires signed chunks)")]
+    #[error("missing or invalid MAC (the run requires signed chunks: does the actor have the run's key and the same `[run] integrity`?)")]
     Unauthenticated,
 }
 

@@ -44,8 +44,8 @@ pub struct ZenohConfig {
     pub config_file: Option<PathBuf>,
     /// Batches (64 KiB each) a link may queue for data-priority messages, 1–16 (this field
     /// overrides the config file's). zenoh's default of 2 makes a publisher of large messages wait
-    /// on the link every 128 KiB; 16 (ours) cut the 8-actor weights broadcast of `bench ingest`
-    /// from about 160 to 115 ms here.
+    /// on the link every 128 KiB; 16 (ours) took the 8-actor weights broadcast of `bench ingest`
+    /// from 150–175 to 105–130 ms on a 2-core host.
     pub tx_queue_batches: usize,
 }
 
