@@ -30,12 +30,12 @@ fuzz_target!(|data: &[u8]| {
     }
     let decoded = RolloutChunk::decode(bytes);
     if let Ok(c) = &decoded {
-        let want = expect_admit(c, bytes.len(), signed, version, &mut HashMap::new());
+        let want = expect_admit(c, bytes, signed, version, &mut HashMap::new());
         assert_eq!(first.is_ok(), want, "admission disagrees with the rules: {first:?}");
     }
     if first.is_ok() {
-        let c = decoded.as_ref().expect("an admitted chunk decodes");
-        assert!(!signed || crowdnav_proto::verify_chunk(c, &key()), "admitted an unsigned chunk");
+        assert!(decoded.is_ok(), "an admitted chunk decodes");
+        assert!(!signed || crowdnav_proto::verify_encoded(bytes, &key()), "admitted an unsigned chunk");
         // The very same bytes again are a replay.
         assert!(matches!(store.admit_bytes("fuzz", bytes), Err(Reject::Duplicate { .. })), "a replayed chunk was admitted");
     }
@@ -46,7 +46,7 @@ fuzz_target!(|data: &[u8]| {
         crowdnav_proto::sign_chunk(&mut c, &key());
         let encoded = c.encode_to_vec();
         let got = other.admit_bytes("fuzz", &encoded);
-        assert_eq!(got.is_ok(), expect_admit(&c, encoded.len(), true, version, &mut HashMap::new()), "signed: {got:?}");
+        assert_eq!(got.is_ok(), expect_admit(&c, &encoded, true, version, &mut HashMap::new()), "signed: {got:?}");
         take_and_check(&mut other, 1);
     }
     let stats = store.stats();

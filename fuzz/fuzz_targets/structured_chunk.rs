@@ -196,7 +196,7 @@ fn run(u: &mut Unstructured) -> Result<()> {
         }
         // Judge what the store actually received (damage may still decode).
         if let Ok(received) = RolloutChunk::decode(bytes.as_slice()) {
-            let want = expect_admit(&received, bytes.len(), signed, version, &mut senders);
+            let want = expect_admit(&received, &bytes, signed, version, &mut senders);
             assert_eq!(got.is_ok(), want, "admission disagrees with the rules: {got:?}");
         } else {
             assert!(got.is_err(), "admitted undecodable bytes");

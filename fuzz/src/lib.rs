@@ -115,11 +115,13 @@ pub struct SenderModel {
 
 /// An independent statement of the admission rules (replay/src/lib.rs docs): whether `c`, sent as
 /// `encoded`, must be admitted by a store at `version` with `senders`. Updates `senders` on accept.
-pub fn expect_admit(c: &RolloutChunk, encoded_len: usize, signed: bool, version: u64, senders: &mut HashMap<String, SenderModel>) -> bool {
-    if encoded_len > MAX_CHUNK_BYTES {
+/// The MAC covers the bytes as sent (its own field cut out), not a re-encoding of `c`: a
+/// non-canonical encoding of a signed chunk is not signed.
+pub fn expect_admit(c: &RolloutChunk, encoded: &[u8], signed: bool, version: u64, senders: &mut HashMap<String, SenderModel>) -> bool {
+    if encoded.len() > MAX_CHUNK_BYTES {
         return false;
     }
-    if signed && !crowdnav_proto::verify_chunk(c, &key()) {
+    if signed && !crowdnav_proto::verify_encoded(encoded, &key()) {
         return false;
     }
     let (t, b) = (c.steps as usize, c.envs as usize);

@@ -136,12 +136,18 @@ fn unsigned_or_badly_signed_chunks_are_refused_when_a_key_is_set() {
         let other = Integrity::ALL.into_iter().find(|&i| i != integrity).unwrap();
         let wrong_algorithm = crowdnav_proto::encode_signed(c.clone(), &ChunkKey::new(other, b"run key"));
         assert_eq!(s.admit_bytes("a", &wrong_algorithm).unwrap_err().kind(), "unauthenticated");
+        // Bytes added to a signed chunk, even an unknown field a decoder drops, void the MAC
+        // (found by the `rollout_admission` fuzz target: the MAC covers the bytes as sent).
+        let mut padded = vec![0xc0, 0x01, 0x05];
+        padded.extend(crowdnav_proto::encode_signed(c.clone(), &key));
+        assert_eq!(RolloutChunk::decode(padded.as_slice()).unwrap().sequence, c.sequence, "still decodes");
+        assert_eq!(s.admit_bytes("a", &padded).unwrap_err().kind(), "unauthenticated");
         // Signed as actors do (tag appended) and as a decoded message re-encoded (tag in place).
         s.admit_bytes("a", &crowdnav_proto::encode_signed(c.clone(), &key)).unwrap();
         let mut signed = chunk("a", 1, 1, 0, 1);
         crowdnav_proto::sign_chunk(&mut signed, &key);
         admit(&mut s, &signed).unwrap();
-        assert_eq!(s.stats().rejected["unauthenticated"], 3);
+        assert_eq!(s.stats().rejected["unauthenticated"], 4);
     }
 }
 
