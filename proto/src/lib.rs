@@ -175,10 +175,13 @@ impl ChunkKey {
 /// The field number of `RolloutChunk.mac` in `crowdnav.proto`.
 const MAC_FIELD: u64 = 19;
 
-/// Where the one top-level field `number` of an encoded message lies: `Ok(Some((the whole field,
-/// its value)))`, `Ok(None)` when absent, `Err` when the bytes do not parse as protobuf fields at
-/// the top level or carry the field twice (a writer of ours writes it once).
-fn only_field(bytes: &[u8], number: u64) -> Result<Option<(std::ops::Range<usize>, std::ops::Range<usize>)>, ()> {
+/// A field's place in an encoded message: (the whole field, its value), as byte ranges.
+type FieldSpan = (std::ops::Range<usize>, std::ops::Range<usize>);
+
+/// Where the one top-level field `number` of an encoded message lies: `Ok(Some(span))`, `Ok(None)`
+/// when absent, `Err` when the bytes do not parse as protobuf fields at the top level or carry the
+/// field twice (a writer of ours writes it once).
+fn only_field(bytes: &[u8], number: u64) -> Result<Option<FieldSpan>, ()> {
     use prost::encoding::decode_varint;
     let mut rest = bytes;
     let at = |rest: &[u8]| bytes.len() - rest.len();

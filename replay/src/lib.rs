@@ -207,10 +207,8 @@ impl ReplayStore {
             return Err(Reject::Oversized { bytes: bytes.len(), limit: self.cfg.max_chunk_bytes });
         }
         let c = RolloutChunk::decode(bytes).map_err(|e| Reject::Malformed(format!("undecodable: {e}")))?;
-        if let Some(key) = &self.cfg.chunk_key {
-            if !crowdnav_proto::verify_encoded(bytes, key) {
-                return Err(Reject::Unauthenticated);
-            }
+        if self.cfg.chunk_key.as_ref().is_some_and(|key| !crowdnav_proto::verify_encoded(bytes, key)) {
+            return Err(Reject::Unauthenticated);
         }
         let (t, b) = (c.steps as usize, c.envs as usize);
         if t != self.cfg.steps {
