@@ -280,7 +280,7 @@ impl ReplayStore {
             ("bootstrap_visible", boot(|o| &o.visible)),
         ];
         for (name, v) in fields {
-            // Branch-free per block, so it vectorises (an early-exit `any` does not).
+            // Branch-free per block, so the compiler may vectorise it (an early-exit `any` cannot be).
             if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite())) {
                 return Err(Reject::NonFinite(name));
             }
