@@ -58,6 +58,10 @@ pub struct IngestArgs {
     /// default) or blake3 (keyed BLAKE3 / BLAKE3).
     #[arg(long, default_value = "sha256")]
     integrity: crowdnav_proto::Integrity,
+    /// Send the weights over loopback TCP even where zenoh shared memory could carry them (as
+    /// `[zenoh] shared_memory = false`), to compare the two.
+    #[arg(long)]
+    no_shared_memory: bool,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -138,6 +142,7 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
         weight_receivers: a.receivers,
         weight_rounds: a.rounds,
         integrity: a.integrity,
+        shared_memory: !a.no_shared_memory,
     })?;
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&r)?),
@@ -152,6 +157,10 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
                     vec![
                         format!("weights broadcast to {} ({} MB)", r.weights.receivers, r.weights.bytes / 1_000_000),
                         format!("median {:.1} ms, max {:.1} ms", r.weights.median_ms, r.weights.max_ms),
+                    ],
+                    vec![
+                        "weights pieces in shared memory".into(),
+                        format!("{} of {} per version", r.weights.shared_pieces, r.weights.pieces),
                     ],
                     vec![
                         format!("{} of the blob / hashing floor", r.integrity.name()),

@@ -220,3 +220,23 @@ fn predictor_commands_have_help() {
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage"), "{args:?}");
     }
 }
+
+/// Where memory locking is limited (no `CAP_IPC_LOCK`, `ulimit -l` of 8 MiB) zenoh shared memory is
+/// off, with one line that says why, and the weights still reach every receiver, over TCP.
+#[test]
+fn shared_memory_is_off_where_memory_locking_is_limited_and_weights_still_arrive() {
+    let bin = env!("CARGO_BIN_EXE_crowdnav");
+    let bench = ["bench", "ingest", "--integrity", "blake3", "--actors", "1", "--seconds", "0.2", "--receivers", "2", "--rounds", "1", "--format", "json"];
+    // Root keeps CAP_IPC_LOCK across exec unless it leaves the bounding set.
+    let mut argv: Vec<&str> = if unsafe { libc::geteuid() } == 0 { vec!["setpriv", "--bounding-set=-ipc_lock", "--"] } else { vec![] };
+    argv.extend(["prlimit", "--memlock=8388608:8388608", "--", bin]);
+    argv.extend(bench);
+    let out = Command::new(argv[0]).args(&argv[1..]).env("CROWDNAV_DATA_DIR", data_dir()).env("CROWDNAV_LOG", "info").output().expect("setpriv and prlimit (util-linux) run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{argv:?}: {err}");
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["weights"]["pieces"], 39, "the paper network in 256 KiB pieces");
+    assert_eq!(r["weights"]["shared_pieces"], 0, "no piece in shared memory");
+    assert_eq!(err.matches("zenoh shared memory off").count(), 1, "said once:\n{err}");
+    assert!(err.contains("CAP_IPC_LOCK"), "{err}");
+}

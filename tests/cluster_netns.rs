@@ -164,7 +164,8 @@ impl Cluster {
     }
 
     /// The run's config; every process reads the same one but for its `[zenoh]` section (with TLS
-    /// on, the certificate of [`Cluster::zenoh_file`]).
+    /// on, the certificate of [`Cluster::zenoh_file`]). The namespaces share `/dev/shm`, which
+    /// separate hosts would not: shared memory is off, so weights cross the veth links.
     fn config(&self, name: &str, mode: &str, extra_learner: &str) -> PathBuf {
         let key = self.dir.join("hmac.key");
         // Written once: rewriting it would truncate the file under a process that is reading it.
@@ -177,7 +178,7 @@ impl Cluster {
             format!(
                 "[run]\nname = \"{prefix}\"\nseed = 7\ntotal_env_steps = 1000000\nnetwork = \"fast\"\nactors = 2\nhmac_key_file = {key:?}\n\n\
                  [actor]\nenvs = {ENVS}\nconnect_timeout_s = 120\n\n[learner]\ncheckpoint_every = 2\n{extra_learner}\n\n\
-                 [ppo]\nsteps = {STEPS}\nepochs = 2\n\n[zenoh]\nmode = \"{mode}\"\nconnect = [\"{router}\"]\n{tls}",
+                 [ppo]\nsteps = {STEPS}\nepochs = 2\n\n[zenoh]\nmode = \"{mode}\"\nconnect = [\"{router}\"]\nshared_memory = false\n{tls}",
                 prefix = self.prefix,
                 router = self.router_endpoint(),
                 tls = if self.tls { format!("config_file = {:?}\n", self.zenoh_file(name)) } else { String::new() },

@@ -33,6 +33,8 @@ pub struct IngestBench {
     pub weight_receivers: usize,
     pub weight_rounds: usize,
     pub integrity: Integrity,
+    /// `[zenoh] shared_memory` of every session (used where this process may lock memory).
+    pub shared_memory: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -57,6 +59,10 @@ pub struct BroadcastReport {
     pub network: &'static str,
     pub bytes: usize,
     pub receivers: usize,
+    /// Pieces per version, and how many of them went out in zenoh shared memory (the rest over
+    /// loopback TCP).
+    pub pieces: usize,
+    pub shared_pieces: usize,
     /// Per round: publish start → the last receiver holds the verified blob, ms.
     pub rounds_ms: Vec<f64>,
     pub median_ms: f64,
@@ -101,8 +107,8 @@ fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
     }
 }
 
-fn loopback(port: Option<u16>) -> anyhow::Result<ZenohConfig> {
-    let mut c = ZenohConfig::default();
+fn loopback(port: Option<u16>, shared_memory: bool) -> anyhow::Result<ZenohConfig> {
+    let mut c = ZenohConfig { shared_memory, ..ZenohConfig::default() };
     match port {
         Some(p) => c.connect = vec![format!("tcp/127.0.0.1:{p}")],
         None => {
@@ -125,7 +131,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let keys = Keys::new(&format!("bench-ingest-{}", std::process::id()))?;
     let paper = PolicyConfig::paper(b.width);
-    let learner_cfg = loopback(None)?;
+    let learner_cfg = loopback(None, b.shared_memory)?;
     let port = port_of(&learner_cfg);
     let learner = rt.block_on(crowdnav_transport::open(&learner_cfg))?;
     let subscriber = rt.block_on(crowdnav_transport::rollout_subscriber(&learner, &keys, 64))?;
@@ -138,7 +144,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     let stop = Arc::new(AtomicBool::new(false));
     let mut actor_threads = Vec::new();
     for i in 0..b.actors {
-        let session = rt.block_on(crowdnav_transport::open(&loopback(Some(port))?))?;
+        let session = rt.block_on(crowdnav_transport::open(&loopback(Some(port), b.shared_memory)?))?;
         let id = format!("synthetic-{i}");
         let publisher = rt.block_on(crowdnav_transport::rollout_publisher(&session, &keys, &id))?;
         let (handle, stop, mut chunk, key) = (rt.handle().clone(), stop.clone(), template.clone(), key.clone());
@@ -172,15 +178,14 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     let mut start: Option<(Instant, u64)> = None;
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
-        if let Some((t0, _)) = start {
-            if t0.elapsed().as_secs_f64() >= b.seconds {
-                break;
-            }
+        if let Some((t0, _)) = start
+            && t0.elapsed().as_secs_f64() >= b.seconds
+        {
+            break;
         }
         anyhow::ensure!(Instant::now() < deadline, "bench ingest: no chunks arrived within 60 s");
         let Ok(Some(sample)) = subscriber.recv_timeout(Duration::from_millis(200)) else { continue };
-        let key = sample.key_expr().to_string();
-        if store.admit_bytes(&key, &sample.payload().to_bytes()).is_ok() && start.is_none() {
+        if store.admit_bytes(sample.key_expr().as_str(), &sample.payload().to_bytes()).is_ok() && start.is_none() {
             start = Some((Instant::now(), store.stats().accepted_env_steps));
         }
         while store.take_batch(b.envs).is_some() {}
@@ -198,7 +203,7 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     }
     let chunks = accepted_steps / (b.steps * b.envs) as u64;
 
-    let weights = rt.block_on(broadcast(&learner, &keys, port, b, &paper))?;
+    let weights = rt.block_on(broadcast(&learner, learner_cfg.shared_memory_in_use(), &keys, port, b, &paper))?;
     rt.block_on(async { learner.close().await.ok() });
     Ok(IngestReport {
         benchmark: "ingest",
@@ -216,12 +221,13 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
 }
 
 /// Times `weight_rounds` broadcasts of the `paper` network to `weight_receivers` sessions.
-async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, port: u16, b: &IngestBench, paper: &PolicyConfig) -> anyhow::Result<BroadcastReport> {
+/// `shared_memory`: whether the learner's session offers it.
+async fn broadcast(learner: &crowdnav_transport::zenoh::Session, shared_memory: bool, keys: &Keys, port: u16, b: &IngestBench, paper: &PolicyConfig) -> anyhow::Result<BroadcastReport> {
     let blob = crowdnav_policy::to_bytes(&paper.init(1, &burn::tensor::Device::flex()))?;
-    let broadcaster = WeightsBroadcaster::new(learner, keys, b.integrity).await?;
+    let broadcaster = WeightsBroadcaster::new(learner, keys, b.integrity, shared_memory).await?;
     let mut receivers = Vec::new();
     for _ in 0..b.weight_receivers {
-        let s = crowdnav_transport::open(&loopback(Some(port))?).await?;
+        let s = crowdnav_transport::open(&loopback(Some(port), b.shared_memory)?).await?;
         let l = WeightsListener::new(&s, keys).await?;
         receivers.push((s, l));
     }
@@ -232,9 +238,10 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
         tokio::time::timeout(Duration::from_secs(30), rx.wait_for(|w| w.is_some())).await.map_err(|_| anyhow::anyhow!("a receiver never got version 0"))??;
     }
     let mut rounds_ms = Vec::new();
+    let mut published = None;
     for v in 1..=b.weight_rounds as u64 {
         let t0 = Instant::now();
-        broadcaster.publish(v, &blob).await?;
+        published = Some(broadcaster.publish(v, &blob).await?);
         for (_, l) in &receivers {
             let mut rx = l.latest();
             tokio::time::timeout(Duration::from_secs(30), rx.wait_for(|w| w.as_ref().is_some_and(|w| w.version == v)))
@@ -265,6 +272,8 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, keys: &Keys, po
         network: "paper",
         bytes: blob.len(),
         receivers: b.weight_receivers,
+        pieces: published.map_or(0, |p| p.pieces),
+        shared_pieces: published.map_or(0, |p| p.shared),
         median_ms: median(rounds_ms.clone()),
         max_ms,
         digest_ms,

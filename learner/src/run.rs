@@ -156,7 +156,7 @@ impl Ingest {
     fn next(&mut self, rt: &tokio::runtime::Runtime, timeout: Duration, mut admit: impl FnMut(&str, &[u8])) -> anyhow::Result<()> {
         let Some(grpc) = &mut self.grpc else {
             match self.zenoh.recv_timeout(timeout) {
-                Ok(Some(sample)) => admit(&sample.key_expr().to_string(), &sample.payload().to_bytes()),
+                Ok(Some(sample)) => admit(sample.key_expr().as_ref(), &sample.payload().to_bytes()),
                 Ok(None) => {}
                 Err(e) => anyhow::bail!("rollout subscriber closed: {e}"),
             }
@@ -167,7 +167,7 @@ impl Ingest {
             tokio::select! {
                 sample = zenoh.recv_async() => {
                     let sample = sample.map_err(|e| anyhow::anyhow!("rollout subscriber closed: {e}"))?;
-                    admit(&sample.key_expr().to_string(), &sample.payload().to_bytes());
+                    admit(sample.key_expr().as_ref(), &sample.payload().to_bytes());
                 }
                 item = grpc.recv() => {
                     let (source, bytes) = item.context("the gRPC rollout service stopped")?;
@@ -279,7 +279,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
 
     let (session, broadcaster, subscriber) = rt.block_on(async {
         let session = crowdnav_transport::open(&r.zenoh).await?;
-        let b = WeightsBroadcaster::new(&session, &keys, r.integrity).await?;
+        let b = WeightsBroadcaster::new(&session, &keys, r.integrity, r.zenoh.shared_memory_in_use()).await?;
         let from = match r.settings.rollouts_from {
             RolloutsFrom::Actors => keys.all_rollouts(),
             RolloutsFrom::Replay => keys.all_admitted(),
@@ -310,7 +310,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         if let Some(hub) = &hub {
             hub.publish(version, &blob);
         }
-        rt.block_on(broadcaster.publish(version, &blob))
+        rt.block_on(broadcaster.publish(version, &blob)).map(drop)
     };
     publish(&ppo, counters.version)?;
     status.lock().expect("status lock").record_progress(counters.version, counters.env_steps, counters.episodes, 0.0);

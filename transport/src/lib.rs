@@ -17,6 +17,7 @@ use anyhow::Context;
 use crowdnav_proto::{Integrity, Message, WeightsAssembler, WeightsChunk, split_weights};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
+use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
 
@@ -47,11 +48,17 @@ pub struct ZenohConfig {
     /// on the link every 128 KiB; 16 (ours) took the 8-actor weights broadcast of `bench ingest`
     /// from 150–175 to 105–130 ms on a 2-core host.
     pub tx_queue_batches: usize,
+    /// Let same-host peers hand over weights through POSIX shared memory (zenoh's SHM): the
+    /// learner writes each version once into a pool that actors on its host map, instead of
+    /// sending a copy down every loopback link. Used only where this process may lock memory
+    /// without limit (root, `CAP_IPC_LOCK`, or `LimitMEMLOCK=infinity`), since zenoh locks the
+    /// pages of every pool it maps; elsewhere, and between hosts, weights go over the links.
+    pub shared_memory: bool,
 }
 
 impl Default for ZenohConfig {
     fn default() -> Self {
-        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None, tx_queue_batches: 16 }
+        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None, tx_queue_batches: 16, shared_memory: true }
     }
 }
 
@@ -79,6 +86,23 @@ impl ZenohConfig {
         Ok(())
     }
 
+    /// Whether this process's sessions offer shared memory: asked for, compiled in (feature
+    /// `shm`) and allowed by the memory-lock limit. Peers negotiate it per link, so a peer that
+    /// says no (or sits on another host) gets the same weights over the network.
+    pub fn shared_memory_in_use(&self) -> bool {
+        if !self.shared_memory || !cfg!(feature = "shm") {
+            return false;
+        }
+        match unlimited_memory_lock() {
+            Ok(()) => true,
+            Err(why) => {
+                static SAID: std::sync::Once = std::sync::Once::new();
+                SAID.call_once(|| tracing::info!("zenoh shared memory off ({why}): weights go over the links; `zenoh.shared_memory = false` silences this"));
+                false
+            }
+        }
+    }
+
     fn to_zenoh(&self) -> anyhow::Result<zenoh::Config> {
         self.validate()?;
         let mut c = match &self.config_file {
@@ -100,6 +124,12 @@ impl ZenohConfig {
         }
         set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
         set(&mut c, "transport/link/tx/queue/size/data", self.tx_queue_batches.to_string())?;
+        set(&mut c, "transport/shared_memory/enabled", self.shared_memory_in_use().to_string())?;
+        // zenoh's implicit optimisation would copy every large message (rollouts too) into a pool
+        // per sender, which each receiver maps and locks, and (zenoh#2787 reports) keeps after the
+        // sender restarts: a long-lived learner would pile up its actors' pools. Only the weights
+        // broadcaster's one explicit pool is shared.
+        set(&mut c, "transport/shared_memory/transport_optimization/enabled", "false".into())?;
         // Keep retrying the connect endpoints forever: actors may start before the learner, and
         // everyone may start before the router. The same endpoints are redialled (with
         // `connect/retry` backoff, 1 s doubling to 4 s) whenever an established session drops,
@@ -111,6 +141,31 @@ impl ZenohConfig {
             set(&mut c, "adminspace/enabled", "true".into())?;
         }
         Ok(c)
+    }
+}
+
+/// zenoh `mlock`s every shared-memory pool it creates or maps, and a failed lock on the
+/// receiving side drops the sample without a word (reported as eclipse-zenoh/zenoh#2788), so
+/// shared memory is only safe where locking is not limited.
+fn unlimited_memory_lock() -> Result<(), String> {
+    if !cfg!(target_os = "linux") {
+        return Err("supported on Linux only".into());
+    }
+    let status = std::fs::read_to_string("/proc/self/status").map_err(|e| format!("/proc/self/status: {e}"))?;
+    let cap_ipc_lock = status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|caps| caps & (1 << 14) != 0);
+    if cap_ipc_lock {
+        return Ok(());
+    }
+    let limits = std::fs::read_to_string("/proc/self/limits").map_err(|e| format!("/proc/self/limits: {e}"))?;
+    let memlock = limits.lines().find(|l| l.starts_with("Max locked memory")).map(|l| l.split_whitespace().nth(3).unwrap_or("?").to_owned());
+    match memlock.as_deref() {
+        Some("unlimited") => Ok(()),
+        Some(bytes) => Err(format!("this process may lock {bytes} bytes (`ulimit -l`); it needs `unlimited` or CAP_IPC_LOCK")),
+        None => Err("no memory-lock limit in /proc/self/limits".into()),
     }
 }
 
@@ -275,18 +330,21 @@ pub struct WeightsBroadcaster {
     integrity: Integrity,
     publisher: zenoh::pubsub::Publisher<'static>,
     /// The newest version's encoded pieces; shared (not copied) with each put and query reply.
-    latest: Arc<Mutex<Vec<bytes::Bytes>>>,
+    latest: Arc<Mutex<Vec<ZBytes>>>,
+    /// Where pieces are written when shared memory is in use: made at the first publish.
+    pool: Option<std::sync::OnceLock<Option<SharedPool>>>,
     _queryable: zenoh::query::Queryable<()>,
 }
 
 impl WeightsBroadcaster {
-    pub async fn new(session: &zenoh::Session, keys: &Keys, integrity: Integrity) -> anyhow::Result<WeightsBroadcaster> {
+    /// `shared_memory`: [`ZenohConfig::shared_memory_in_use`] of the session's configuration.
+    pub async fn new(session: &zenoh::Session, keys: &Keys, integrity: Integrity, shared_memory: bool) -> anyhow::Result<WeightsBroadcaster> {
         let publisher = session
             .declare_publisher(keys.weights())
             .congestion_control(CongestionControl::Block)
             .await
             .map_err(|e| anyhow::anyhow!("declare weights publisher: {e}"))?;
-        let latest: Arc<Mutex<Vec<bytes::Bytes>>> = Arc::default();
+        let latest: Arc<Mutex<Vec<ZBytes>>> = Arc::default();
         let answer = latest.clone();
         let key = keys.latest_weights();
         let reply_key = key.clone();
@@ -302,20 +360,92 @@ impl WeightsBroadcaster {
             })
             .await
             .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
-        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), integrity, publisher, latest, _queryable: queryable })
+        let pool = (shared_memory && cfg!(feature = "shm")).then(std::sync::OnceLock::new);
+        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), integrity, publisher, latest, pool, _queryable: queryable })
     }
 
     /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
-    pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<()> {
-        let chunks: Vec<bytes::Bytes> = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
+    /// Returns how it was cut: pieces, and how many were written to shared memory (same-host
+    /// receivers that offer it get those as descriptors; everyone else gets the bytes).
+    pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<Published> {
+        let pieces: Vec<WeightsChunk> = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
             .into_iter()
-            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c }.encode_to_vec().into())
+            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c })
             .collect();
+        let pool = self.pool.as_ref().and_then(|p| {
+            p.get_or_init(|| SharedPool::new(SHARED_POOL_VERSIONS * pieces.iter().map(|c| c.encoded_len()).sum::<usize>())).as_ref()
+        });
+        let mut shared = 0;
+        let chunks: Vec<ZBytes> = pieces
+            .iter()
+            .map(|c| match pool.and_then(|p| p.place(c)) {
+                Some(z) => {
+                    shared += 1;
+                    z
+                }
+                None => c.encode_to_vec().into(),
+            })
+            .collect();
+        if pool.is_some() && shared < chunks.len() {
+            tracing::debug!("weights v{version}: {} of {} pieces did not fit the shared pool and go over the links", chunks.len() - shared, chunks.len());
+        }
+        let published = Published { pieces: chunks.len(), shared };
         *self.latest.lock().expect("weights lock") = chunks.clone();
         for c in chunks {
             self.publisher.put(c).await.map_err(|e| anyhow::anyhow!("publish weights v{version}: {e}"))?;
         }
-        Ok(())
+        Ok(published)
+    }
+}
+
+/// What [`WeightsBroadcaster::publish`] sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Published {
+    pub pieces: usize,
+    /// Pieces written to shared memory.
+    pub shared: usize,
+}
+
+/// A pool holds this many versions: the newest (kept for late joiners), the one being written,
+/// and pieces receivers have not let go of yet.
+const SHARED_POOL_VERSIONS: usize = 3;
+
+#[cfg(feature = "shm")]
+struct SharedPool(zenoh::shm::ShmProvider<zenoh::shm::PosixShmProviderBackend>);
+
+#[cfg(feature = "shm")]
+impl SharedPool {
+    fn new(bytes: usize) -> Option<SharedPool> {
+        match zenoh::shm::ShmProviderBuilder::default_backend(bytes).wait() {
+            Ok(p) => Some(SharedPool(p)),
+            Err(e) => {
+                tracing::warn!("no shared-memory pool of {bytes} bytes ({e}): weights go over the links");
+                None
+            }
+        }
+    }
+
+    /// The encoded piece in shared memory, or `None` when the pool is full.
+    fn place(&self, c: &WeightsChunk) -> Option<ZBytes> {
+        let mut buf = self.0.alloc(c.encoded_len()).with_policy::<zenoh::shm::GarbageCollect>().wait().ok()?;
+        let mut out: &mut [u8] = buf.as_mut();
+        c.encode(&mut out).expect("a buffer of the encoded length");
+        Some(buf.into())
+    }
+}
+
+/// Without the `shm` feature no pool is ever made.
+#[cfg(not(feature = "shm"))]
+struct SharedPool;
+
+#[cfg(not(feature = "shm"))]
+impl SharedPool {
+    fn new(_bytes: usize) -> Option<SharedPool> {
+        None
+    }
+
+    fn place(&self, _c: &WeightsChunk) -> Option<ZBytes> {
+        None
     }
 }
 
@@ -464,6 +594,86 @@ mod tests {
         for bad in [0, 17] {
             let err = ZenohConfig { tx_queue_batches: bad, ..Default::default() }.validate().unwrap_err().to_string();
             assert!(err.contains("zenoh.tx_queue_batches") && err.contains("1 to 16"), "{err}");
+        }
+    }
+
+    fn free_port() -> u16 {
+        std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port()
+    }
+
+    /// A receiver session on `port`, with the weights it assembles and, per piece it got,
+    /// whether the piece arrived in shared memory.
+    async fn receiver(port: u16, keys: &Keys, shared_memory: bool) -> (zenoh::Session, WeightsListener, Arc<Mutex<Vec<bool>>>) {
+        let cfg = ZenohConfig { connect: vec![format!("tcp/127.0.0.1:{port}")], shared_memory, ..Default::default() };
+        let session = open(&cfg).await.unwrap();
+        let in_shm = Arc::new(Mutex::new(Vec::new()));
+        let seen = in_shm.clone();
+        session
+            .declare_subscriber(keys.weights())
+            .callback(move |s| seen.lock().unwrap().push(is_shm(s.payload())))
+            .background()
+            .await
+            .unwrap();
+        let listener = WeightsListener::new(&session, keys).await.unwrap();
+        (session, listener, in_shm)
+    }
+
+    #[cfg(feature = "shm")]
+    fn is_shm(z: &ZBytes) -> bool {
+        z.as_shm().is_some()
+    }
+
+    #[cfg(not(feature = "shm"))]
+    fn is_shm(_z: &ZBytes) -> bool {
+        false
+    }
+
+    async fn wait_version(l: &WeightsListener, v: u64) -> Weights {
+        let mut rx = l.latest();
+        let w = tokio::time::timeout(Duration::from_secs(20), rx.wait_for(|w| w.as_ref().is_some_and(|w| w.version == v))).await;
+        w.expect("weights in time").unwrap().clone().unwrap()
+    }
+
+    /// Where this process may use zenoh's shared memory, a same-host receiver that offers it gets
+    /// every piece in it, one that does not gets them over TCP, and a version bigger than the pool
+    /// still arrives whole (the pieces that do not fit go over the link); elsewhere nothing is in
+    /// shared memory and both receivers still get every version.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn weights_go_through_shared_memory_to_same_host_receivers_that_offer_it() {
+        let port = free_port();
+        let cfg = ZenohConfig { listen: vec![format!("tcp/127.0.0.1:{port}")], ..Default::default() };
+        let shm = cfg.shared_memory_in_use();
+        let learner = open(&cfg).await.unwrap();
+        let keys = Keys::new(&format!("shm-test-{}", std::process::id())).unwrap();
+        let broadcaster = WeightsBroadcaster::new(&learner, &keys, Integrity::Blake3, shm).await.unwrap();
+        let (_s1, with, with_seen) = receiver(port, &keys, true).await;
+        let (_s2, without, without_seen) = receiver(port, &keys, false).await;
+        let blob = |pieces: usize| (0..pieces * WEIGHT_CHUNK_BYTES - 7).map(|i| (i * 31 % 251) as u8).collect::<Vec<u8>>();
+        let small = blob(4);
+        // Version 0 until both receivers have it: their subscriptions must reach the learner first.
+        for _ in 0..100 {
+            broadcaster.publish(0, &small).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if with.latest().borrow().is_some() && without.latest().borrow().is_some() {
+                break;
+            }
+        }
+        with_seen.lock().unwrap().clear();
+        without_seen.lock().unwrap().clear();
+
+        assert_eq!(broadcaster.publish(1, &small).await.unwrap().shared, if shm { 4 } else { 0 });
+        for l in [&with, &without] {
+            assert_eq!(*wait_version(l, 1).await.blob, small);
+        }
+        assert_eq!(*with_seen.lock().unwrap(), vec![shm; 4], "pieces in shared memory, receiver that offers it");
+        assert_eq!(*without_seen.lock().unwrap(), vec![false; 4], "receiver without shared memory");
+
+        // The pool was sized at the first version (3 × 4 pieces), one of which it still holds.
+        let big = blob(24);
+        let shared = broadcaster.publish(2, &big).await.unwrap().shared;
+        assert!(if shm { shared > 0 && shared < 24 } else { shared == 0 }, "{shared} of 24 pieces in shared memory");
+        for l in [&with, &without] {
+            assert_eq!(*wait_version(l, 2).await.blob, big);
         }
     }
 }
