@@ -252,7 +252,19 @@ fn resolve_listen(endpoints: &mut [String]) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn learner_run(cfg: &Config, toml_text: String, run_dir: PathBuf, steps: Option<u64>, resume: bool, batch_envs: usize, progress: bool, stop: Arc<AtomicBool>) -> anyhow::Result<crowdnav_learner::RunSummary> {
+/// How this invocation runs the configured learner.
+struct Launch {
+    run_dir: PathBuf,
+    /// `--steps`, in place of `[run] total_env_steps`.
+    steps: Option<u64>,
+    resume: bool,
+    batch_envs: usize,
+    progress: bool,
+    stop: Arc<AtomicBool>,
+}
+
+fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Result<crowdnav_learner::RunSummary> {
+    let Launch { run_dir, steps, resume, batch_envs, progress, stop } = launch;
     let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
     crowdnav_learner::run::run(crowdnav_learner::LearnerRun {
         run: cfg.run.name.clone(),
@@ -282,7 +294,8 @@ pub fn learner(args: LearnerArgs, data: Option<&Path>) -> anyhow::Result<()> {
     }
     let run_dir = args.run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&cfg.run.name));
     let batch = args.batch_envs.unwrap_or(cfg.run.actors * cfg.actor.envs);
-    let summary = learner_run(&cfg, text, run_dir, args.steps, args.resume, batch, true, install_stop_handler())?;
+    let launch = Launch { run_dir, steps: args.steps, resume: args.resume, batch_envs: batch, progress: true, stop: install_stop_handler() };
+    let summary = learner_run(&cfg, text, launch)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }
@@ -433,7 +446,8 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
         children.push((id, child));
     }
     let batch = cfg.run.actors * cfg.actor.envs;
-    let result = learner_run(&cfg, resolved, run_dir.clone(), args.steps, args.resume, batch, !args.quiet, stop);
+    let launch = Launch { run_dir: run_dir.clone(), steps: args.steps, resume: args.resume, batch_envs: batch, progress: !args.quiet, stop };
+    let result = learner_run(&cfg, resolved, launch);
     for (id, child) in children {
         // zenoh actors have been told to stop by the learner; gRPC has no such message.
         if grpc_actors {

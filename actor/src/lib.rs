@@ -235,7 +235,7 @@ fn collect(
     model: &PolicyNet,
     device: &Device,
     h: &mut Vec<f32>,
-    masks: &mut Vec<f32>,
+    masks: &mut [f32],
     rng: &mut ChaCha8Rng,
     steps: usize,
 ) -> Chunk {

@@ -310,15 +310,12 @@ mod tests {
 
     #[test]
     fn validation_names_the_field() {
-        let mut c = EnvConfig::default();
-        c.time_step = 0.1;
+        let c = EnvConfig { time_step: 0.1, ..Default::default() };
         assert_eq!(c.validate().unwrap_err().field, "env.time_step");
         let mut c = EnvConfig::default();
         c.robot.v_pref = -1.0;
         assert_eq!(c.validate().unwrap_err().field, "env.robot.v_pref");
-        let mut c = EnvConfig::default();
-        c.prediction = PredictionMode::Truth;
-        c.uncertainty_aware = true;
+        let c = EnvConfig { prediction: PredictionMode::Truth, uncertainty_aware: true, ..Default::default() };
         assert_eq!(c.validate().unwrap_err().field, "env.uncertainty_aware");
         let mut c = EnvConfig::default();
         c.reward.collision_probability_threshold = 1.5;

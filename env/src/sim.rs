@@ -836,7 +836,7 @@ mod tests {
     #[test]
     fn truth_prediction_of_a_vanishing_pedestrian_reproduces_the_hold_bug() {
         // Pedestrian present until frame 6 only; after one step (frame 6) it is gone at t+1.
-        let peds = vec![standing("ped", 1, 0..7, 14.0, 3.0)];
+        let peds = [standing("ped", 1, 0..7, 14.0, 3.0)];
         for (fix, want) in [(false, [0.0f32, 0.0]), (true, [14.0, 3.0])] {
             let mut cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
             cfg.fixes.truth_hold_current_position = fix;

@@ -147,14 +147,14 @@ impl VecEnv {
                 let mut t = slot.env.advance(a);
                 slot.terminal_pos = [slot.env.robot().px, slot.env.robot().py];
                 if t.done {
-                    if slot.env.config().fixes.terminal_prediction_reward_from_terminal_state {
-                        if let Some(p) = &predictor {
-                            let mut out = [std::mem::take(&mut slot.forecasts)];
-                            p.predict(&[slot.env.prediction_request()], &mut out);
-                            let [f] = out;
-                            t.pred_reward = slot.env.observe(Some(f));
-                            t.reward = t.env_reward + t.pred_reward;
-                        }
+                    if slot.env.config().fixes.terminal_prediction_reward_from_terminal_state
+                        && let Some(p) = &predictor
+                    {
+                        let mut out = [std::mem::take(&mut slot.forecasts)];
+                        p.predict(&[slot.env.prediction_request()], &mut out);
+                        let [f] = out;
+                        t.pred_reward = slot.env.observe(Some(f));
+                        t.reward = t.env_reward + t.pred_reward;
                     }
                     slot.start_episode();
                 }

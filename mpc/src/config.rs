@@ -225,16 +225,16 @@ impl MpcConfig {
         if s.max_eval == 0 {
             return Err("mpc.solver.max_eval must be positive".into());
         }
-        if !(s.feasibility_tol >= 0.0) {
+        if s.feasibility_tol.is_nan() || s.feasibility_tol < 0.0 {
             return Err("mpc.solver.feasibility_tol must be ≥ 0".into());
         }
-        if !(self.md_delta > 0.0) {
+        if self.md_delta.is_nan() || self.md_delta <= 0.0 {
             return Err("mpc.md_delta must be positive".into());
         }
-        if let Some(m) = self.ed_soft.slack_max {
-            if !(m >= 0.0) {
-                return Err("mpc.ed_soft.slack_max must be ≥ 0".into());
-            }
+        if let Some(m) = self.ed_soft.slack_max
+            && (m.is_nan() || m < 0.0)
+        {
+            return Err("mpc.ed_soft.slack_max must be ≥ 0".into());
         }
         Ok(())
     }

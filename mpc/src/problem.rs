@@ -174,7 +174,7 @@ pub struct Problem {
 pub fn md_threshold(cov: [f64; 4], delta: f64, r_safe: f64, normaliser: MdNormaliser) -> Option<f64> {
     let (a, b, c) = (cov[0], 0.5 * (cov[1] + cov[2]), cov[3]);
     let det = a * c - b * b;
-    if !(det > 0.0 && a > 0.0) || !det.is_finite() {
+    if !det.is_finite() || det <= 0.0 || a.is_nan() || a <= 0.0 {
         return None;
     }
     let two_pi = 2.0 * std::f64::consts::PI;
@@ -588,6 +588,6 @@ mod tests {
         let stages: Vec<usize> = p.constraints.iter().map(|c| c.stage).collect();
         assert_eq!(stages, (0..K).collect::<Vec<_>>());
         assert_eq!(p.constraints[0].mu, [2.0, 0.0]);
-        assert!(p.max_violation(&vec![0.0; N_CTRL]) > 0.2);
+        assert!(p.max_violation(&[0.0; N_CTRL]) > 0.2);
     }
 }

@@ -68,7 +68,7 @@ fn random_scene(rng: &mut ChaCha8Rng, n: usize) -> Scene {
         if (x * x + y * y).sqrt() < 4.0 {
             continue;
         }
-        let (speed, dir): (f64, f64) = (rng.random_range(0.0..1.5), rng.random_range(-3.14..3.14));
+        let (speed, dir): (f64, f64) = (rng.random_range(0.0..1.5), rng.random_range(-std::f64::consts::PI..std::f64::consts::PI));
         let mut p = ahead(0.0, 0.0);
         p.current = [x, y];
         for k in 0..K {

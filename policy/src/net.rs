@@ -221,7 +221,7 @@ impl PolicyConfig {
     }
 
     fn build(&self, rng: &mut InitRng, zeros: bool, device: &Device) -> PolicyNet {
-        assert!(self.attn_dim % self.heads == 0, "attn_dim must be a multiple of heads");
+        assert!(self.attn_dim.is_multiple_of(self.heads), "attn_dim must be a multiple of heads");
         let pick = |i: LinearInit| if zeros { LinearInit::Zeros } else { i };
         let torch = pick(LinearInit::TorchDefault);
         let orth2 = pick(LinearInit::Orthogonal(std::f64::consts::SQRT_2));
@@ -476,7 +476,7 @@ impl PolicyNet {
     fn recurrent_heads(&self, x: Tensor<2>, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
         let rows = x.dims()[0];
         let b = h0.dims()[0];
-        assert!(b > 0 && rows % b == 0, "rows {rows} is not a multiple of B = {b}");
+        assert!(b > 0 && rows.is_multiple_of(b), "rows {rows} is not a multiple of B = {b}");
         assert_eq!(masks.dims()[0], rows, "masks must have one entry per row");
         let t_len = rows / b;
         let gi = self.gru.input_projection(x);

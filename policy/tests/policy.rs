@@ -44,7 +44,7 @@ fn padded_batch(detected: &[usize], width: usize, seed: u64) -> ObsBatch {
     let mut spatial = Vec::new();
     for (b, &n) in detected.iter().enumerate() {
         robot.extend([rng.uniform(-4.0, 4.0), rng.uniform(-4.0, 4.0), rng.uniform(15.0, 95.0), rng.uniform(5.0, 60.0), 1.0]);
-        robot.extend([rng.uniform(15.0, 95.0), rng.uniform(5.0, 60.0), 4.1667, rng.uniform(0.0, 6.28)]);
+        robot.extend([rng.uniform(15.0, 95.0), rng.uniform(5.0, 60.0), 4.1667, rng.uniform(0.0, std::f64::consts::TAU)]);
         let dummy = b == 0 && n == 1; // first env: nobody visible
         for j in 0..slots {
             for k in 0..width {

@@ -58,10 +58,7 @@ impl TrajectoryPredictor for Timed {
 }
 
 fn env_config(uaw: bool) -> EnvConfig {
-    let mut cfg = EnvConfig::default();
-    cfg.prediction = PredictionMode::Inferred;
-    cfg.uncertainty_aware = uaw;
-    cfg
+    EnvConfig { prediction: PredictionMode::Inferred, uncertainty_aware: uaw, ..Default::default() }
 }
 
 pub fn run(data_dir: &Path, model: Pretrained, envs: usize, steps: usize) -> anyhow::Result<BenchResult> {

@@ -176,7 +176,7 @@ fn cell_rows(net: &FastNet, n: usize, z: &mut [f32], c: &mut [f32], h_out: &mut 
         for j in 0..HID {
             hr[j] *= z[3 * HID + j];
         }
-        for m in 0..OUT {
+        for (m, om) in o[r].iter_mut().enumerate() {
             let w = &net.out_w[m * HID..(m + 1) * HID];
             let mut acc = [0.0f32; 8];
             for k in (0..HID).step_by(8) {
@@ -184,7 +184,7 @@ fn cell_rows(net: &FastNet, n: usize, z: &mut [f32], c: &mut [f32], h_out: &mut 
                     acc[l] += w[k + l] * hr[k + l];
                 }
             }
-            o[r][m] = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + net.out_b[m];
+            *om = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + net.out_b[m];
         }
     }
 }

@@ -85,10 +85,10 @@ pub fn contribution(p: [f32; 2], v: [f32; 2], q: [f32; 2], u: [f32; 2], g: GridP
 /// Max-pools one neighbour into `grid`.
 #[inline]
 pub fn pool(grid: &mut [f32; SECTORS], p: [f32; 2], v: [f32; 2], q: [f32; 2], u: [f32; 2], g: GridParams, inside: Inside) {
-    if let Some((s, val)) = contribution(p, v, q, u, g, inside) {
-        if val > grid[s] {
-            grid[s] = val;
-        }
+    if let Some((s, val)) = contribution(p, v, q, u, g, inside)
+        && val > grid[s]
+    {
+        grid[s] = val;
     }
 }
 

@@ -27,7 +27,7 @@ impl Point {
 pub fn point_nll(p: &Point, x: [f64; 2]) -> f64 {
     let (sxx, sxy, syy) = (p.cov[0], p.cov[1], p.cov[2]);
     let det = sxx * syy - sxy * sxy;
-    if !(det > 0.0) {
+    if det.is_nan() || det <= 0.0 {
         return -NLL_CAP.ln();
     }
     let dx = x[0] - p.mu[0];
@@ -41,7 +41,7 @@ pub fn point_nll(p: &Point, x: [f64; 2]) -> f64 {
 pub fn mahalanobis(p: &Point, x: [f64; 2]) -> f64 {
     let (sxx, sxy, syy) = (p.cov[0], p.cov[1], p.cov[2]);
     let det = sxx * syy - sxy * sxy;
-    if !(det > 0.0) {
+    if det.is_nan() || det <= 0.0 {
         return f64::INFINITY;
     }
     let dx = x[0] - p.mu[0];

@@ -471,16 +471,19 @@ pub fn window_group(w: &crate::data::Window, inside: Inside, key: [u64; 2]) -> G
     }
 }
 
+/// One row's network input at one step: displacement `d`, pedestrian grid, vehicle grid.
+pub type RecordedInput = ([f32; 2], [f32; SECTORS], [f32; SECTORS]);
+
 /// Runs the network alone on recorded per-step inputs `steps[s][row] = (d, g_ped, g_veh)` (every
 /// row stepped at every step, dropout off); returns the raw outputs `[s][row]`.
-pub fn run_recorded(net: &FastNet, steps: &[Vec<([f32; 2], [f32; SECTORS], [f32; SECTORS])>]) -> Vec<Vec<[f32; OUT]>> {
+pub fn run_recorded(net: &FastNet, steps: &[Vec<RecordedInput>]) -> Vec<Vec<[f32; OUT]>> {
     run_recorded_masked(net, steps, None)
 }
 
 /// [`run_recorded`] with dropout masks `masks(step, row)` (bits per embedding, order e_pos, e_ped, e_veh).
 pub fn run_recorded_masked(
     net: &FastNet,
-    steps: &[Vec<([f32; 2], [f32; SECTORS], [f32; SECTORS])>],
+    steps: &[Vec<RecordedInput>],
     masks: Option<&dyn Fn(usize, usize) -> [u64; 3]>,
 ) -> Vec<Vec<[f32; OUT]>> {
     let n = steps.first().map_or(0, |s| s.len());

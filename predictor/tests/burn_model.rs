@@ -38,7 +38,7 @@ fn fast_path_matches_the_burn_model() {
     let mut worst = [0.0f32; 2];
     for (wi, gw) in g["windows"].as_array().unwrap().iter().enumerate().step_by(3) {
         let n = gw["ped_ids"].as_array().unwrap().len();
-        let steps: Vec<Vec<([f32; 2], [f32; 8], [f32; 8])>> = (0..STEPS)
+        let steps: Vec<Vec<crowdnav_predictor::rollout::RecordedInput>> = (0..STEPS)
             .map(|s| {
                 let st = &gw["lstm_steps"][s];
                 (0..n).map(|i| (vec2(&st["disp_in"][i]), vec8(&st["ped_feat"][i]), vec8(&st["veh_feat"][i]))).collect()

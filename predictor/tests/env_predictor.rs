@@ -13,10 +13,7 @@ use crowdnav_predictor::env_predictor::{request_group, request_group_without_av}
 use crowdnav_predictor::{DropoutMode, PcgPredictor, PredictorOptions, Pretrained};
 
 fn env_config(uaw: bool) -> EnvConfig {
-    let mut cfg = EnvConfig::default();
-    cfg.prediction = PredictionMode::Inferred;
-    cfg.uncertainty_aware = uaw;
-    cfg
+    EnvConfig { prediction: PredictionMode::Inferred, uncertainty_aware: uaw, ..Default::default() }
 }
 
 /// Runs the cached predictor and compares with the uncached one on every call.

@@ -79,7 +79,7 @@ fn network_step_on_recorded_inputs() {
     for gw in g["windows"].as_array().unwrap() {
         let w = golden_window(gw);
         let n = w.n();
-        let steps: Vec<Vec<([f32; 2], [f32; 8], [f32; 8])>> = (0..STEPS)
+        let steps: Vec<Vec<crowdnav_predictor::rollout::RecordedInput>> = (0..STEPS)
             .map(|s| {
                 let st = &gw["lstm_steps"][s];
                 (0..n).map(|i| (vec2(&st["disp_in"][i]), vec8(&st["ped_feat"][i]), vec8(&st["veh_feat"][i]))).collect()
