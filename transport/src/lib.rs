@@ -360,7 +360,7 @@ impl WeightsBroadcaster {
             })
             .await
             .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
-        let pool = (shared_memory && cfg!(feature = "shm")).then(std::sync::OnceLock::new);
+        let pool = shared_memory.then(std::sync::OnceLock::new);
         Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), integrity, publisher, latest, pool, _queryable: queryable })
     }
 
