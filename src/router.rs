@@ -4,12 +4,13 @@
 //! connects, as a zenoh client or peer, to one router that forwards rollouts, weights and commands.
 //! `zenohd` (the zenoh project's router) does the same job; this subcommand saves installing it
 //! and uses the same `[zenoh]` section as the other processes. It runs until SIGINT or SIGTERM and
-//! logs every session that opens or closes, so an operator sees actors come and go.
+//! logs every session that opens or closes (sampled every 0.1 s), so an operator sees actors come
+//! and go.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crowdnav_transport::{RemoteSession, Router};
 
@@ -17,8 +18,9 @@ use crate::config::Config;
 
 /// Where a router listens when neither the command line nor the config says.
 const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
-/// How often the session list is compared with the last one.
-const POLL: Duration = Duration::from_secs(1);
+/// How often the session list is compared with the last one: a session shorter than this may go
+/// unlogged (at 1 s a 4-update learner of the netns TLS test was missed, a flaky test).
+const POLL: Duration = Duration::from_millis(100);
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -65,16 +67,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tracing::info!("router {} connecting to {r}", router.zid());
     }
     let mut known = BTreeMap::new();
-    let mut last_poll = Instant::now() - POLL;
     while !STOP.load(Ordering::SeqCst) {
-        if last_poll.elapsed() >= POLL {
-            last_poll = Instant::now();
-            match router.status() {
-                Ok(status) => known = log_changes(&known, status.sessions.into_iter().map(|s| (s.zid.clone(), s)).collect()),
-                Err(e) => tracing::warn!("cannot read the router's sessions: {e:#}"),
-            }
+        match router.status() {
+            Ok(status) => known = log_changes(&known, status.sessions.into_iter().map(|s| (s.zid.clone(), s)).collect()),
+            Err(e) => tracing::warn!("cannot read the router's sessions: {e:#}"),
         }
-        std::thread::sleep(Duration::from_millis(100));
+        std::thread::sleep(POLL);
     }
     tracing::info!("router {} stopping ({} sessions open)", router.zid(), known.len());
     router.close()
