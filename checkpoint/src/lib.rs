@@ -191,6 +191,24 @@ pub fn latest_version(root: &Path) -> Option<u64> {
     std::fs::read_to_string(root.join(LATEST_FILE)).ok()?.trim().parse().ok()
 }
 
+/// One moment's view of a checkpoints root, from [`published`].
+pub struct Published {
+    /// The checkpoints `latest` has reached, oldest first.
+    pub checkpoints: Vec<(PathBuf, Manifest)>,
+    /// What `latest` names: the newest of them.
+    pub latest: Option<u64>,
+}
+
+/// The published checkpoints. `latest` is read first, so a version whose directory is in place
+/// but whose `latest` has not moved yet ([`write`] in progress) is left out. Nothing counts
+/// before a first `latest`.
+pub fn published(root: &Path) -> anyhow::Result<Published> {
+    let Some(latest) = latest_version(root) else { return Ok(Published { checkpoints: vec![], latest: None }) };
+    let mut checkpoints = list(root)?;
+    checkpoints.retain(|(_, m)| m.counters.version <= latest);
+    Ok(Published { checkpoints, latest: Some(latest) })
+}
+
 /// Resolves `path` — a run directory, its `checkpoints/` directory, a `latest` file, or one
 /// checkpoint directory — to a checkpoint directory.
 pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
@@ -311,6 +329,21 @@ mod tests {
         let versions: Vec<u64> = list(&root).unwrap().iter().map(|(_, m)| m.counters.version).collect();
         assert_eq!(versions, [5, 12]);
         assert_eq!(latest_version(&root), Some(12));
+        std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn published_leaves_out_a_version_whose_latest_has_not_moved_yet() {
+        let run = temp("published");
+        let root = run.join(DIR);
+        assert!(published(&root).unwrap().checkpoints.is_empty(), "nothing before a first `latest`");
+        write(&run, manifest(2), b"m2", b"o2").unwrap();
+        write(&run, manifest(4), b"m4", b"o4").unwrap();
+        // Version 4's directory is in place, `latest` still names 2: `write` between its renames.
+        std::fs::write(root.join(LATEST_FILE), "00000002\n").unwrap();
+        let p = published(&root).unwrap();
+        assert_eq!((p.checkpoints.iter().map(|(_, m)| m.counters.version).collect::<Vec<_>>(), p.latest), (vec![2], Some(2)));
+        assert_eq!(list(&root).unwrap().len(), 2);
         std::fs::remove_dir_all(run).ok();
     }
 

@@ -116,8 +116,11 @@ type Infos = ReceiverStream<Result<CheckpointInfo, Status>>;
 impl CheckpointService for CheckpointServer {
     async fn list(&self, _: Request<ListCheckpointsRequest>) -> Result<Response<ListCheckpointsResponse>, Status> {
         let root = self.root.clone();
-        let (checkpoints, latest) =
-            blocking(move || Ok((describe_each(crowdnav_checkpoint::list(&root)?), crowdnav_checkpoint::latest_version(&root)))).await?;
+        let (checkpoints, latest) = blocking(move || {
+            let p = crowdnav_checkpoint::published(&root)?;
+            Ok((describe_each(p.checkpoints), p.latest))
+        })
+        .await?;
         Ok(Response::new(ListCheckpointsResponse { checkpoints, latest }))
     }
 
@@ -158,10 +161,10 @@ impl CheckpointService for CheckpointServer {
                 let (r, seen, only_latest) = (root.clone(), last, first && after.is_none());
                 // A version counts once `latest` has reached it: its directory is complete then.
                 let found = blocking(move || {
-                    let latest = crowdnav_checkpoint::latest_version(&r);
-                    let mut fresh: Vec<(PathBuf, Manifest)> = crowdnav_checkpoint::list(&r)?
+                    let mut fresh: Vec<(PathBuf, Manifest)> = crowdnav_checkpoint::published(&r)?
+                        .checkpoints
                         .into_iter()
-                        .filter(|(_, m)| latest.is_some_and(|l| m.counters.version <= l) && seen.is_none_or(|s| m.counters.version > s))
+                        .filter(|(_, m)| seen.is_none_or(|s| m.counters.version > s))
                         .collect();
                     if only_latest {
                         fresh = fresh.pop().into_iter().collect();
