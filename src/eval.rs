@@ -90,9 +90,9 @@ pub struct PlannerArgs {
     #[arg(long, value_name = "NAME|PATH")]
     pub predictor: Option<String>,
     /// The predictor's dropout at inference: `on` as the authors ran it, `off`, or `seeded`
-    /// (reproducible masks, cached predictions).
-    #[arg(long, value_enum, default_value_t = DropoutMode::On)]
-    pub dropout: DropoutMode,
+    /// (reproducible masks, cached predictions) [default: a policy's training setting, else on].
+    #[arg(long, value_enum)]
+    pub dropout: Option<DropoutMode>,
     /// TOML config file (its [env] section); missing fields take the paper's defaults. For
     /// `--planner policy` the default is the configuration the checkpoint was trained with.
     #[arg(long, value_name = "FILE")]
@@ -181,6 +181,12 @@ impl PlannerArgs {
             .unwrap_or_else(|| "uaw-pcg".into())
     }
 
+    /// The `--dropout` mode; a policy defaults to the one it was trained with (so that it sees
+    /// the forecasts it learned from).
+    pub fn dropout(&self) -> DropoutMode {
+        self.dropout.or_else(|| self.trained_config().ok().flatten().map(|c| c.run.predictor_dropout)).unwrap_or(DropoutMode::On)
+    }
+
     /// Whether the `--predictor` model has meaningful covariances, without loading it.
     fn predictor_uncertainty_aware(&self) -> anyhow::Result<bool> {
         let name = self.predictor_name();
@@ -203,9 +209,9 @@ impl PlannerArgs {
             return Ok(None);
         }
         let name = self.predictor_name();
-        let opts = PredictorOptions { dropout: self.dropout, ..PredictorOptions::default() };
+        let opts = PredictorOptions { dropout: self.dropout(), ..PredictorOptions::default() };
         let p = crowdnav_predictor::load_trajectory_predictor(&name, data, &opts).with_context(|| format!("--predictor {name}"))?;
-        tracing::debug!("predictor {} (uncertainty-aware: {}, dropout {:?})", p.name(), p.uncertainty_aware(), self.dropout);
+        tracing::debug!("predictor {} (uncertainty-aware: {}, dropout {:?})", p.name(), p.uncertainty_aware(), opts.dropout);
         Ok(Some(p))
     }
 
@@ -297,7 +303,7 @@ pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
                 v["prediction"] = serde_json::json!("inferred");
                 v["predictor"] = serde_json::json!(env.predictor().map(|p| p.name().to_string()));
                 v["uncertainty_aware"] = serde_json::json!(env.config().uncertainty_aware);
-                v["dropout"] = serde_json::json!(args.planner.dropout);
+                v["dropout"] = serde_json::json!(args.planner.dropout());
             }
             println!("{}", serde_json::to_string_pretty(&v)?)
         }
@@ -307,7 +313,7 @@ pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
                 println!(
                     "predictor {} (dropout {}, {}uncertainty-aware)",
                     p.name(),
-                    args.planner.dropout.to_possible_value().map_or_else(String::new, |v| v.get_name().to_string()),
+                    args.planner.dropout().to_possible_value().map_or_else(String::new, |v| v.get_name().to_string()),
                     if p.uncertainty_aware() { "" } else { "not " }
                 );
             }
@@ -352,7 +358,7 @@ pub fn print_summary(s: &Summary) {
     }
 }
 
-fn write_episodes_csv(path: &Path, records: &[EpisodeRecord], dt: f64, opts: MetricOptions) -> anyhow::Result<()> {
+pub(crate) fn write_episodes_csv(path: &Path, records: &[EpisodeRecord], dt: f64, opts: MetricOptions) -> anyhow::Result<()> {
     let mut out = String::from(
         "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward\n",
     );

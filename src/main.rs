@@ -5,6 +5,7 @@ mod bench;
 mod config;
 mod data;
 mod eval;
+mod experiment;
 mod output;
 mod plot;
 mod policy_planner;
@@ -76,6 +77,13 @@ enum Command {
     ///
     /// Example: crowdnav validate runs/local --follow   (alongside a running `crowdnav train`)
     Validate(validate::Args),
+    /// Reproduce a table: train every run of an experiment file over its seeds, select one
+    /// checkpoint per seed on the validation split, test it once, and report.
+    ///
+    /// `run` is resumable: a seed with a result is skipped, a stopped one resumes from its
+    /// checkpoints. `report` writes results/<experiment>/{table.md, table.json, curves.png}.
+    #[command(subcommand)]
+    Experiment(experiment::Command),
     /// Serve a run's checkpoints over gRPC until Ctrl-C.
     ///
     /// Other machines then list and pull them (`crowdnav checkpoint list|pull --server URL`) or
@@ -125,6 +133,7 @@ fn main() {
         Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Validate(a) => validate::run(a, data),
+        Command::Experiment(c) => experiment::run(c, data),
         Command::Checkpoints(a) => remote::serve(a),
         Command::Checkpoint(c) => remote::checkpoint(c),
         Command::Status(a) => remote::status(a),

@@ -53,13 +53,17 @@ const W: u32 = 1000;
 const H: u32 = 720;
 
 /// One curve: name, x (env steps), y, colour.
-type Series<'a> = (&'a str, &'a [f64], &'a [f64], Rgb);
+pub(crate) type Series<'a> = (&'a str, &'a [f64], &'a [f64], Rgb);
 
-/// Draws one panel with its series into the rectangle `(x, y, w, h)`.
-fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, series: &[Series]) {
+/// A shaded range under a curve (the spread over seeds): x, low, high, colour.
+pub(crate) type Band<'a> = (&'a [f64], &'a [f64], &'a [f64], Rgb);
+
+/// Draws one panel with its bands and series into the rectangle `(x, y, w, h)`.
+pub(crate) fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, series: &[Series], bands: &[Band]) {
     let (x0, y0, w, h) = rect;
     let finite = |v: &&f64| v.is_finite();
-    let ys: Vec<f64> = series.iter().flat_map(|(_, _, s, _)| s.iter().filter(finite).copied()).collect();
+    let band_ys = bands.iter().flat_map(|(_, lo, hi, _)| lo.iter().chain(hi.iter()).filter(finite).copied());
+    let ys: Vec<f64> = series.iter().flat_map(|(_, _, s, _)| s.iter().filter(finite).copied()).chain(band_ys).collect();
     let (mut lo, mut hi) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     if !lo.is_finite() {
         (lo, hi) = (0.0, 1.0);
@@ -80,13 +84,22 @@ fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, series: &[Ser
     cv.text(px0 as i32, (py0 + ph) as i32 + 8, &format!("{xl:.0}"), 1, INK);
     let right = format!("{xh:.0} env steps");
     cv.text((px0 + pw) as i32 - 8 * right.len() as i32, (py0 + ph) as i32 + 8, &right, 1, INK);
+    let to_px = |x: f64, y: f64| (px0 + pw * ((x - xl) / (xh - xl)) as f32, py0 + ph * (1.0 - ((y - lo) / (hi - lo)) as f32));
+    for (xs, low, high, c) in bands {
+        let ok: Vec<usize> = (0..xs.len()).filter(|&i| low[i].is_finite() && high[i].is_finite()).collect();
+        if ok.len() >= 2 {
+            let mut pts: Vec<(f32, f32)> = ok.iter().map(|&i| to_px(xs[i], high[i])).collect();
+            pts.extend(ok.iter().rev().map(|&i| to_px(xs[i], low[i])));
+            cv.fill_polygon(&pts, *c, 0.2);
+        }
+    }
     let mut lx = px0 as i32 + 10;
     for (name, xs, s, c) in series {
         let pts: Vec<(f32, f32)> = xs
             .iter()
             .zip(s.iter())
             .filter(|(_, y)| y.is_finite())
-            .map(|(&x, &y)| (px0 + pw * ((x - xl) / (xh - xl)) as f32, py0 + ph * (1.0 - ((y - lo) / (hi - lo)) as f32)))
+            .map(|(&x, &y)| to_px(x, y))
             .collect();
         cv.polyline(&pts, *c, 1.0, 2.0, None);
         if pts.len() == 1 {
@@ -113,10 +126,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !val.is_empty() {
         outcomes.push(("validation success", &val_x, &val_success, INK));
     }
-    panel(&mut cv, (0.0, 0.0, hw, hh), "episode outcomes (last 100)", &outcomes);
-    panel(&mut cv, (hw, 0.0, hw, hh), "mean episode return", &[("return", &c.steps, &c.ret, SIGMA)]);
-    panel(&mut cv, (0.0, hh, hw, hh), "policy loss", &[("L_pi", &c.steps, &c.policy_loss, PLAN)]);
-    panel(&mut cv, (hw, hh, hw, hh), "value loss", &[("L_V", &c.steps, &c.value_loss, INK)]);
+    panel(&mut cv, (0.0, 0.0, hw, hh), "episode outcomes (last 100)", &outcomes, &[]);
+    panel(&mut cv, (hw, 0.0, hw, hh), "mean episode return", &[("return", &c.steps, &c.ret, SIGMA)], &[]);
+    panel(&mut cv, (0.0, hh, hw, hh), "policy loss", &[("L_pi", &c.steps, &c.policy_loss, PLAN)], &[]);
+    panel(&mut cv, (hw, hh, hw, hh), "value loss", &[("L_V", &c.steps, &c.value_loss, INK)], &[]);
     let out = args.out.unwrap_or_else(|| args.run_dir.join("learning_curves.png"));
     let png = cv.pm.encode_png().context("PNG encoding failed")?;
     write_atomic(&out, |f| Ok(f.write_all(&png)?))?;

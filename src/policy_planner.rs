@@ -24,19 +24,19 @@ pub struct PolicyPlanner {
 impl PolicyPlanner {
     /// Loads and verifies a checkpoint (a run dir, its `checkpoints/`, `latest`, or one version).
     pub fn load(path: &Path) -> anyhow::Result<PolicyPlanner> {
-        let c = crowdnav_learner::checkpoint::load(path)?;
-        let network = Network::parse(&c.manifest.network)?;
+        let (dir, manifest, bytes) = crowdnav_learner::checkpoint::load_model(path)?;
+        let network = Network::parse(&manifest.network)?;
         // The training config fixes what the network reads (`[run] robot_input`).
-        let trained: crate::config::Config = toml::from_str(&c.manifest.config_toml).with_context(|| format!("{}: its training config", c.dir.display()))?;
-        let policy = crate::train::RunSettings { network, ..trained.run }.policy_config(c.manifest.spatial_width);
+        let trained: crate::config::Config = toml::from_str(&manifest.config_toml).with_context(|| format!("{}: its training config", dir.display()))?;
+        let policy = crate::train::RunSettings { network, ..trained.run }.policy_config(manifest.spatial_width);
         let device = Device::flex();
-        let model = crowdnav_policy::from_bytes(&policy, &c.model, &device)?;
+        let model = crowdnav_policy::from_bytes(&policy, &bytes, &device)?;
         Ok(PolicyPlanner {
             model,
             device,
             hidden: vec![0.0; policy.hidden],
             mask: 0.0,
-            label: format!("policy(v{})", c.manifest.counters.version),
+            label: format!("policy(v{})", manifest.counters.version),
         })
     }
 }

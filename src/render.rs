@@ -1188,7 +1188,7 @@ mod tests {
             speed_fraction: 0.8,
             prediction: Some(PredictionArg::Truth),
             predictor: None,
-            dropout: crowdnav_predictor::DropoutMode::On,
+            dropout: Some(crowdnav_predictor::DropoutMode::On),
             config: None,
             checkpoint: None,
         };
@@ -1232,7 +1232,7 @@ mod tests {
             speed_fraction: 0.8,
             prediction: Some(PredictionArg::Inferred),
             predictor: Some("uaw-pcg".into()),
-            dropout: crowdnav_predictor::DropoutMode::Seeded,
+            dropout: Some(crowdnav_predictor::DropoutMode::Seeded),
             config: None,
             checkpoint: None,
         };

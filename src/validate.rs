@@ -9,7 +9,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use crowdnav_env::{MetricOptions, Summary};
-use crowdnav_predictor::DropoutMode;
 
 use crate::eval::{Built, PlannerArg, PlannerArgs};
 use crate::output::Format;
@@ -51,6 +50,28 @@ pub struct Row {
     pub intrusion_ratio_pct: Option<f64>,
 }
 
+/// How `select` picks one checkpoint of a run, in words (the README and every selection record
+/// say it).
+pub const SELECTION_RULE: &str = "highest validation success averaged over the checkpoint and its neighbours by version \
+(window 3, fewer at the ends); ties: higher own validation success, then lower own validation collision rate, then the later version";
+
+/// The checkpoint to report for a run, chosen on `split` rows only (never the test split).
+///
+/// 48 validation episodes move the rate in steps of 0.021 and saturate at 1.00, so the raw
+/// maximum picks among ties or a lucky spike; the window prefers a checkpoint whose
+/// neighbours are good too, and the later version wins what is left (lower learning rate).
+pub fn select<'a>(rows: &'a [Row], split: &str) -> Option<(&'a Row, f64)> {
+    let mut rows: Vec<&Row> = rows.iter().filter(|r| r.split == split).collect();
+    rows.sort_by_key(|r| r.version);
+    rows.dedup_by_key(|r| r.version);
+    let smoothed = |i: usize| {
+        let w = &rows[i.saturating_sub(1)..(i + 2).min(rows.len())];
+        w.iter().map(|r| r.success_rate).sum::<f64>() / w.len() as f64
+    };
+    let key = |i: usize| (smoothed(i), rows[i].success_rate, -rows[i].collision_rate, rows[i].version);
+    (0..rows.len()).max_by(|&a, &b| key(a).partial_cmp(&key(b)).unwrap_or(std::cmp::Ordering::Equal)).map(|i| (rows[i], smoothed(i)))
+}
+
 /// The rows already in `RUN_DIR/validation.jsonl` (none if it does not exist).
 pub fn read_rows(run_dir: &Path) -> anyhow::Result<Vec<Row>> {
     let path = run_dir.join(FILE);
@@ -72,7 +93,7 @@ fn evaluate(dir: &Path, split: SplitArg, data: Option<&Path>) -> anyhow::Result<
         speed_fraction: 0.8,
         prediction: None,
         predictor: None,
-        dropout: DropoutMode::On,
+        dropout: None,
         config: None,
         checkpoint: Some(dir.to_path_buf()),
     };
@@ -83,20 +104,26 @@ fn evaluate(dir: &Path, split: SplitArg, data: Option<&Path>) -> anyhow::Result<
 
 /// Evaluates the checkpoints not yet in the file; returns how many it added.
 fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
-    let done: std::collections::HashSet<(u64, String)> = read_rows(&args.run_dir)?.into_iter().map(|r| (r.version, r.split)).collect();
-    let all = crowdnav_checkpoint::list(&args.run_dir.join("checkpoints"))?;
-    let n = all.len();
     let every = args.every.max(1);
+    // The newest joins only in a one-off pass: when following, every checkpoint is the newest
+    // once, and `--every` would mean nothing.
+    let pick = |k: usize, n: usize| k % every == 0 || (k + 1 == n && !args.follow);
+    validate_run(&args.run_dir, args.split, pick, args.format, data)
+}
+
+/// Appends a row for every checkpoint of `run_dir` that `pick(index, count)` takes and the file
+/// does not hold yet; returns how many it added.
+pub fn validate_run(run_dir: &Path, split: SplitArg, pick: impl Fn(usize, usize) -> bool, format: Format, data: Option<&Path>) -> anyhow::Result<usize> {
+    let done: std::collections::HashSet<(u64, String)> = read_rows(run_dir)?.into_iter().map(|r| (r.version, r.split)).collect();
+    let all = crowdnav_checkpoint::list(&run_dir.join("checkpoints"))?;
+    let n = all.len();
     let mut added = 0;
     for (k, (dir, manifest)) in all.into_iter().enumerate() {
         let version = manifest.counters.version;
-        // The newest joins only in a one-off pass: when following, every checkpoint is the
-        // newest once, and `--every` would mean nothing.
-        let newest = k + 1 == n && !args.follow;
-        if (k % every != 0 && !newest) || done.contains(&(version, args.split.name().to_string())) {
+        if !pick(k, n) || done.contains(&(version, split.name().to_string())) {
             continue;
         }
-        let s = evaluate(&dir, args.split, data).with_context(|| format!("evaluating {}", dir.display()))?;
+        let s = evaluate(&dir, split, data).with_context(|| format!("evaluating {}", dir.display()))?;
         let row = Row {
             version,
             env_steps: manifest.counters.env_steps,
@@ -109,10 +136,10 @@ fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
             intrusion_ratio_pct: Some(s.intrusion_ratio_pct.mean).filter(|v| v.is_finite()),
         };
         let line = serde_json::to_string(&row)?;
-        let path = args.run_dir.join(FILE);
+        let path = run_dir.join(FILE);
         let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
         writeln!(f, "{line}")?;
-        match args.format {
+        match format {
             Format::Json => println!("{line}"),
             Format::Table => println!(
                 "version {:>6}  env steps {:>9}  {} success {:.2} collision {:.2} timeout {:.2}",
@@ -135,5 +162,51 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
             return Ok(());
         }
         std::thread::sleep(Duration::from_secs(15));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(version: u64, success: f64, collision: f64) -> Row {
+        Row {
+            version,
+            env_steps: version * 960,
+            split: "validation".into(),
+            episodes: 48,
+            success_rate: success,
+            collision_rate: collision,
+            timeout_rate: 1.0 - success - collision,
+            nav_time_s: None,
+            intrusion_ratio_pct: None,
+        }
+    }
+
+    #[test]
+    fn a_lone_spike_loses_to_a_good_neighbourhood() {
+        let rows = [row(50, 0.6, 0.4), row(100, 1.0, 0.0), row(150, 0.6, 0.4), row(200, 0.9, 0.1), row(250, 0.94, 0.06), row(300, 0.9, 0.1)];
+        let (chosen, smoothed) = select(&rows, "validation").unwrap();
+        assert_eq!(chosen.version, 250);
+        assert!((smoothed - 2.74 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ties_go_to_fewer_collisions_then_to_the_later_version() {
+        // Saturated: every window averages 1.0 but the ends (two rows each).
+        let rows = [row(50, 1.0, 0.0), row(100, 1.0, 0.0), row(150, 1.0, 0.0), row(200, 1.0, 0.0)];
+        assert_eq!(select(&rows, "validation").unwrap().0.version, 200);
+        // Same smoothed and own success: the one with fewer collisions (the rest time out).
+        let rows = [row(50, 0.9, 0.1), row(100, 0.9, 0.0), row(150, 0.9, 0.1)];
+        assert_eq!(select(&rows, "validation").unwrap().0.version, 100);
+    }
+
+    #[test]
+    fn only_rows_of_the_named_split_count() {
+        let mut test = row(100, 1.0, 0.0);
+        test.split = "test".into();
+        let rows = [row(50, 0.5, 0.5), test];
+        assert_eq!(select(&rows, "validation").unwrap().0.version, 50);
+        assert!(select(&rows, "train").is_none());
     }
 }

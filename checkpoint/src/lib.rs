@@ -251,15 +251,25 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<(PathBuf, Manifest)> {
 /// Loads and verifies a checkpoint (every file against its manifest hash).
 pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
     let (dir, manifest) = read_manifest(path)?;
-    let read = |name: &str| -> anyhow::Result<Vec<u8>> {
-        let bytes = std::fs::read(dir.join(name)).with_context(|| format!("cannot read {}/{name}", dir.display()))?;
-        let want = manifest.files.iter().find(|(n, _)| n == name).map(|(_, h)| h.as_str());
-        anyhow::ensure!(want == Some(hex(&bytes).as_str()), "{}/{name}: sha256 does not match the manifest", dir.display());
-        Ok(bytes)
-    };
-    let model = read(MODEL_FILE)?;
-    let optimizer = read(OPTIMIZER_FILE)?;
+    let model = verified(&dir, &manifest, MODEL_FILE)?;
+    let optimizer = verified(&dir, &manifest, OPTIMIZER_FILE)?;
     Ok(Checkpoint { dir, manifest, model, optimizer })
+}
+
+/// Loads and verifies the model of a checkpoint only: what evaluation needs, and all that a
+/// shipped policy (a manifest and `model.bpk`, no optimizer state) holds.
+pub fn load_model(path: &Path) -> anyhow::Result<(PathBuf, Manifest, Vec<u8>)> {
+    let (dir, manifest) = read_manifest(path)?;
+    let model = verified(&dir, &manifest, MODEL_FILE)?;
+    Ok((dir, manifest, model))
+}
+
+/// One file of a checkpoint, checked against the sha256 its manifest records.
+fn verified(dir: &Path, manifest: &Manifest, name: &str) -> anyhow::Result<Vec<u8>> {
+    let bytes = std::fs::read(dir.join(name)).with_context(|| format!("cannot read {}/{name}", dir.display()))?;
+    let want = manifest.files.iter().find(|(n, _)| n == name).map(|(_, h)| h.as_str());
+    anyhow::ensure!(want == Some(hex(&bytes).as_str()), "{}/{name}: sha256 does not match the manifest", dir.display());
+    Ok(bytes)
 }
 
 #[cfg(test)]
@@ -296,6 +306,19 @@ mod tests {
             assert_eq!(c.model, b"model-7");
         }
         assert_eq!(load(&run.join("checkpoints/00000003")).unwrap().optimizer, b"optim-3");
+        std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn a_model_without_its_optimizer_state_loads_for_evaluation_only() {
+        let run = temp("model-only");
+        let dir = write(&run, manifest(4), b"model-4", b"optim-4").unwrap();
+        std::fs::remove_file(dir.join(OPTIMIZER_FILE)).unwrap();
+        assert!(load(&dir).unwrap_err().to_string().contains(OPTIMIZER_FILE));
+        let (_, m, model) = load_model(&dir).unwrap();
+        assert_eq!((m.counters.version, model.as_slice()), (4, b"model-4".as_slice()));
+        std::fs::write(dir.join(MODEL_FILE), b"tampered").unwrap();
+        assert!(load_model(&dir).unwrap_err().to_string().contains("sha256"));
         std::fs::remove_dir_all(run).ok();
     }
 

@@ -318,6 +318,11 @@ impl Ppo {
         let mut seqs: Vec<Sequence> = Vec::new();
         // θ_k without autodiff, for the async pre-pass (built once, only if some chunk lags).
         let proximal_model = batch.iter().any(|r| r.policy_version < j as u64).then(|| self.model.valid());
+        // The chunks in a canonical order, not the order they arrived in: the minibatch shuffle
+        // permutes sequence indices, so with two actors the arrival race would otherwise pick
+        // the minibatches, and the same seed would not give the same run.
+        let mut batch: Vec<&Rollout> = batch.iter().collect();
+        batch.sort_by(|a, b| (&a.actor_id, a.incarnation, a.sequence).cmp(&(&b.actor_id, b.incarnation, b.sequence)));
         for r in batch {
             let lag = (j as u64).saturating_sub(r.policy_version);
             let proximal = proximal_model.as_ref().filter(|_| lag > 0).map(|m| self.proximal(m, r));
@@ -761,5 +766,20 @@ mod tests {
         let mut unscaled = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
         assert_ne!(unscaled.update(&batch, 5).value_loss, a.value_loss);
         assert!(PpoConfig { reward_scale: 0.0, ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn the_arrival_order_of_two_actors_chunks_does_not_change_the_update() {
+        let pc = PolicyConfig::fast(14);
+        let dev = Device::flex().autodiff();
+        let mut first = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
+        let mut second = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
+        let mut batch: Vec<Rollout> = (0..2).map(|i| collected(&first.model.valid(), &pc, 5, i)).collect();
+        batch[1].actor_id = "other".into();
+        let a = first.update(&batch, 5);
+        batch.reverse();
+        let b = second.update(&batch, 5);
+        assert_eq!((a.policy_loss, a.value_loss, a.grad_norm), (b.policy_loss, b.value_loss, b.grad_norm));
+        assert_eq!(outputs(&first, &batch[0]), outputs(&second, &batch[0]));
     }
 }

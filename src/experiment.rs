@@ -1,0 +1,652 @@
+//! `crowdnav experiment run|report FILE.toml`: the paper's tables as runs a reader can rerun.
+//!
+//! An experiment file lists training runs (a base config, TOML overrides, seeds, a step budget)
+//! and baselines (planners that are not trained). `run` trains every seed that has no result yet
+//! (resuming a stopped one), validates all of its checkpoints, picks one by
+//! [`validate::SELECTION_RULE`] and evaluates that one, once, on the test split. The results
+//! directory (meant to be committed) holds everything the report needs, so a lost machine loses
+//! at most the seed in progress: a seed whose `test.json` exists is finished and skipped.
+//!
+//! ```text
+//! results/<experiment>/<run>/seed-<s>/{test.json, test_episodes.csv, metrics.jsonl,
+//!                                      validation.jsonl, config.toml, policy/{manifest.json, model.bpk}}
+//! results/<experiment>/<baseline>/{test.json, test_episodes.csv}
+//! results/<experiment>/{table.md, table.json, curves.png}            (report)
+//! ```
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, ensure};
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+use tiny_skia::{Color, Pixmap};
+
+use crate::eval::{Built, PlannerArg, PlannerArgs, PredictionArg};
+use crate::output::Format;
+use crate::render::{ALERT, Canvas, GOAL, INK, PLAN, Rgb, SIGMA, WARN, write_atomic};
+use crate::scenarios::SplitArg;
+use crate::validate;
+
+/// A seed's (or a baseline's) test-split record; its presence marks the seed finished.
+const TEST_FILE: &str = "test.json";
+const EPISODES_FILE: &str = "test_episodes.csv";
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Train, validate, select and test every run and seed that has no result yet.
+    ///
+    /// Example: crowdnav experiment run experiments/table3.toml --only drl-uaw-pcg --commit
+    Run(RunArgs),
+    /// Gather the results into table.md, table.json and curves.png.
+    ///
+    /// Example: crowdnav experiment report experiments/table3.toml
+    Report(ReportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// The experiment file.
+    file: PathBuf,
+    /// Only these runs or baselines (by name; repeat the flag for more).
+    #[arg(long, value_name = "NAME")]
+    only: Vec<String>,
+    /// Only these seeds of the selected runs.
+    #[arg(long, value_name = "SEED")]
+    seed: Vec<u64>,
+    /// `git commit` each finished seed's results directory as soon as it is written, so that a
+    /// lost machine loses at most the seed in progress.
+    #[arg(long)]
+    commit: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// The experiment file.
+    file: PathBuf,
+}
+
+/// An experiment file.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub experiment: Header,
+    #[serde(default, rename = "run")]
+    pub runs: Vec<RunSpec>,
+    #[serde(default, rename = "baseline")]
+    pub baselines: Vec<BaselineSpec>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Header {
+    /// Names the results (`results/<name>`) and run directories (`runs/<name>`).
+    pub name: String,
+    /// The seeds of every run that does not list its own.
+    pub seeds: Vec<u64>,
+    /// The step budget of every run that does not set its own.
+    pub total_env_steps: u64,
+    /// What a reader should know about the experiment (printed above the table).
+    #[serde(default)]
+    pub description: String,
+    #[serde(default)]
+    pub results_dir: Option<PathBuf>,
+    #[serde(default)]
+    pub runs_dir: Option<PathBuf>,
+}
+
+/// One trained model: a row of the table, trained once per seed.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    pub name: String,
+    /// The row's label (default: the name).
+    pub label: Option<String>,
+    /// The base training config (a path from the working directory).
+    pub config: PathBuf,
+    /// Merged into the base config, table by table.
+    #[serde(default)]
+    pub overrides: toml::Table,
+    pub seeds: Option<Vec<u64>>,
+    pub total_env_steps: Option<u64>,
+    pub paper: Option<PaperRow>,
+}
+
+/// A planner evaluated as it is (the human driver, MPC).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineSpec {
+    pub name: String,
+    pub label: Option<String>,
+    /// As `eval --planner`.
+    pub planner: String,
+    /// As `eval --prediction`, `--predictor`, `--dropout`, `--config`.
+    pub prediction: Option<String>,
+    pub predictor: Option<String>,
+    pub dropout: Option<String>,
+    pub config: Option<PathBuf>,
+    pub paper: Option<PaperRow>,
+}
+
+/// The paper's numbers for a row (Table III), shown beside ours.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperRow {
+    pub success: f64,
+    pub collision: f64,
+    pub timeout: f64,
+    pub nav_time_s: Option<f64>,
+    pub path_length_m: Option<f64>,
+    pub intrusion_pct: Option<f64>,
+}
+
+impl Experiment {
+    /// Reads and checks the file and every run's merged config, before anything runs.
+    pub fn load(path: &Path) -> anyhow::Result<Experiment> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read experiment {}", path.display()))?;
+        let e: Experiment = toml::from_str(&text).map_err(|err| anyhow::anyhow!("{}: {err}", path.display()))?;
+        let at = |what: String| format!("{}: {what}", path.display());
+        check_name(&e.experiment.name).with_context(|| at("field `experiment.name`".into()))?;
+        ensure!(!e.experiment.seeds.is_empty(), at("field `experiment.seeds`: list at least one seed".into()));
+        ensure!(e.experiment.total_env_steps > 0, at("field `experiment.total_env_steps`: must be at least 1".into()));
+        let mut names = std::collections::HashSet::new();
+        for name in e.runs.iter().map(|r| &r.name).chain(e.baselines.iter().map(|b| &b.name)) {
+            check_name(name).with_context(|| at(format!("run or baseline `{name}`")))?;
+            ensure!(names.insert(name.clone()), at(format!("the name `{name}` is used twice")));
+        }
+        for r in &e.runs {
+            ensure!(r.seeds.as_ref().is_none_or(|s| !s.is_empty()), at(format!("run `{}`: field `seeds` is empty", r.name)));
+            ensure!(r.total_env_steps != Some(0), at(format!("run `{}`: field `total_env_steps` must be at least 1", r.name)));
+            let seed = e.seeds(r)[0];
+            e.config_text(r, seed).with_context(|| at(format!("run `{}`", r.name)))?;
+        }
+        for b in &e.baselines {
+            b.planner_args().with_context(|| at(format!("baseline `{}`", b.name)))?;
+        }
+        Ok(e)
+    }
+
+    fn results_dir(&self) -> PathBuf {
+        self.experiment.results_dir.clone().unwrap_or_else(|| Path::new("results").join(&self.experiment.name))
+    }
+
+    fn runs_dir(&self) -> PathBuf {
+        self.experiment.runs_dir.clone().unwrap_or_else(|| Path::new("runs").join(&self.experiment.name))
+    }
+
+    fn seeds<'a>(&'a self, r: &'a RunSpec) -> &'a [u64] {
+        r.seeds.as_deref().unwrap_or(&self.experiment.seeds)
+    }
+
+    fn steps(&self, r: &RunSpec) -> u64 {
+        r.total_env_steps.unwrap_or(self.experiment.total_env_steps)
+    }
+
+    /// The training config of one seed: the base file, the overrides, then the run's name, seed
+    /// and budget; checked as `crowdnav train` checks it.
+    fn config_text(&self, r: &RunSpec, seed: u64) -> anyhow::Result<String> {
+        let base = std::fs::read_to_string(&r.config).with_context(|| format!("cannot read config {}", r.config.display()))?;
+        let mut table: toml::Table = toml::from_str(&base).map_err(|err| anyhow::anyhow!("{}: {err}", r.config.display()))?;
+        merge(&mut table, &r.overrides);
+        let run = table.entry("run").or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let run = run.as_table_mut().ok_or_else(|| anyhow::anyhow!("{}: `run` is not a table", r.config.display()))?;
+        run.insert("name".into(), format!("{}-{}-s{seed}", self.experiment.name, r.name).into());
+        run.insert("seed".into(), toml::Value::Integer(i64::try_from(seed).context("seed above i64::MAX")?));
+        run.insert("total_env_steps".into(), toml::Value::Integer(i64::try_from(self.steps(r)).context("total_env_steps above i64::MAX")?));
+        let text = toml::to_string(&table)?;
+        let cfg: crate::config::Config = toml::from_str(&text).map_err(|err| anyhow::anyhow!("{} with the overrides: {err}", r.config.display()))?;
+        cfg.env.validate()?;
+        cfg.ppo.validate()?;
+        cfg.learner.validate()?;
+        cfg.actor.validate()?;
+        cfg.zenoh.validate()?;
+        Ok(text)
+    }
+}
+
+impl BaselineSpec {
+    fn planner_args(&self) -> anyhow::Result<PlannerArgs> {
+        let value = |field: &str, v: &str, allowed: Vec<String>| anyhow::anyhow!("field `{field}` = {v:?}: allowed values are {}", allowed.join(", "));
+        let names = |vs: &[PlannerArg]| vs.iter().map(|v| v.name().to_string()).collect::<Vec<_>>();
+        let planner = PlannerArg::from_str(&self.planner, false).map_err(|_| value("planner", &self.planner, names(PlannerArg::value_variants())))?;
+        ensure!(planner != PlannerArg::Policy, "field `planner`: a trained policy is a [[run]], not a baseline");
+        let prediction = self
+            .prediction
+            .as_deref()
+            .map(|p| PredictionArg::from_str(p, false).map_err(|_| value("prediction", p, vec!["none".into(), "truth".into(), "inferred".into()])))
+            .transpose()?;
+        let dropout = self
+            .dropout
+            .as_deref()
+            .map(|d| crowdnav_predictor::DropoutMode::from_str(d, false).map_err(|_| value("dropout", d, vec!["on".into(), "off".into(), "seeded".into()])))
+            .transpose()?;
+        let args = PlannerArgs {
+            planner,
+            speed_fraction: 0.8,
+            prediction,
+            predictor: self.predictor.clone(),
+            dropout,
+            config: self.config.clone(),
+            checkpoint: None,
+        };
+        args.env_config()?;
+        Ok(args)
+    }
+}
+
+/// Experiment, run and baseline names become directory names and zenoh key chunks.
+fn check_name(name: &str) -> anyhow::Result<()> {
+    let ok = !name.is_empty() && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+    ensure!(ok, "`{name}`: use lower-case letters, digits, `-` and `_`");
+    Ok(())
+}
+
+/// `over` into `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
+    match cmd {
+        Command::Run(a) => run_all(&a, data),
+        Command::Report(a) => report(&Experiment::load(&a.file)?),
+    }
+}
+
+fn run_all(args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let e = Experiment::load(&args.file)?;
+    let wanted = |name: &str| args.only.is_empty() || args.only.iter().any(|o| o == name);
+    for o in &args.only {
+        ensure!(e.runs.iter().any(|r| &r.name == o) || e.baselines.iter().any(|b| &b.name == o), "--only {o}: no run or baseline of that name in {}", args.file.display());
+    }
+    let results = e.results_dir();
+    for b in e.baselines.iter().filter(|b| wanted(&b.name)) {
+        let out = results.join(&b.name);
+        if out.join(TEST_FILE).is_file() {
+            tracing::info!("baseline {}: finished, skipped", b.name);
+            continue;
+        }
+        tracing::info!("baseline {}: evaluating on the test split", b.name);
+        let summary = test_eval(&b.planner_args()?, &out, data)?;
+        write_json(&out.join(TEST_FILE), &serde_json::json!({ "baseline": b.name, "summary": summary }))?;
+        finished(args.commit, &out, &format!("experiment {}: baseline {} (test success {:.3})", e.experiment.name, b.name, summary.success_rate))?;
+    }
+    for r in e.runs.iter().filter(|r| wanted(&r.name)) {
+        for &seed in e.seeds(r).iter().filter(|s| args.seed.is_empty() || args.seed.contains(s)) {
+            let out = results.join(&r.name).join(format!("seed-{seed}"));
+            if out.join(TEST_FILE).is_file() {
+                tracing::info!("{} seed {seed}: finished, skipped", r.name);
+                continue;
+            }
+            let success = run_seed(&e, r, seed, &out, data).with_context(|| format!("run `{}` seed {seed}", r.name))?;
+            finished(args.commit, &out, &format!("experiment {}: {} seed {seed} (test success {success:.3})", e.experiment.name, r.name))?;
+        }
+    }
+    Ok(())
+}
+
+/// Trains (or resumes), validates, selects and tests one seed; returns its test success rate.
+fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Path>) -> anyhow::Result<f64> {
+    let dir = e.runs_dir().join(&r.name).join(format!("seed-{seed}"));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let cfg_path = dir.join("experiment.toml");
+    std::fs::write(&cfg_path, e.config_text(r, seed)?).with_context(|| format!("cannot write {}", cfg_path.display()))?;
+    let steps = e.steps(r);
+    let trained = |dir: &Path| crowdnav_checkpoint::list(&dir.join(crowdnav_checkpoint::DIR)).map(|l| l.last().map_or(0, |(_, m)| m.counters.env_steps));
+    let before = trained(&dir)?;
+    if before < steps {
+        tracing::info!("{} seed {seed}: training to {steps} env steps in {}{}", r.name, dir.display(), if before > 0 { format!(" (resuming at {before})") } else { String::new() });
+        let mut cmd = std::process::Command::new(std::env::current_exe()?);
+        if let Some(d) = data {
+            cmd.arg("--data").arg(d);
+        }
+        cmd.arg("train").arg("--config").arg(&cfg_path).arg("--run-dir").arg(&dir);
+        if before > 0 {
+            cmd.arg("--resume");
+        }
+        let status = cmd.status().context("cannot start `crowdnav train`")?;
+        ensure!(status.success(), "`crowdnav train` failed ({status}); its logs are in {}", dir.join("logs").display());
+        let after = trained(&dir)?;
+        ensure!(after >= steps, "training stopped at {after} of {steps} env steps; run the experiment again to resume it");
+    }
+    tracing::info!("{} seed {seed}: validating every checkpoint", r.name);
+    validate::validate_run(&dir, SplitArg::Validation, |_, _| true, Format::Table, data)?;
+    let rows = validate::read_rows(&dir)?;
+    let (chosen, smoothed) = validate::select(&rows, SplitArg::Validation.name()).ok_or_else(|| anyhow::anyhow!("{}: no validated checkpoint", dir.display()))?;
+    let ckpt = crowdnav_checkpoint::root_of(&dir).join(crowdnav_checkpoint::dir_name(chosen.version));
+    tracing::info!("{} seed {seed}: chose v{} (validation success {:.3}, window mean {smoothed:.3}); evaluating it on the test split", r.name, chosen.version, chosen.success_rate);
+    let args = PlannerArgs {
+        planner: PlannerArg::Policy,
+        speed_fraction: 0.8,
+        prediction: None,
+        predictor: None,
+        dropout: None,
+        config: None,
+        checkpoint: Some(ckpt.clone()),
+    };
+    let summary = test_eval(&args, out, data)?;
+    // The small artefacts; the chosen model without its optimizer state.
+    let policy = out.join("policy");
+    std::fs::create_dir_all(&policy)?;
+    for name in [crowdnav_checkpoint::MANIFEST_FILE, crowdnav_checkpoint::MODEL_FILE] {
+        std::fs::copy(ckpt.join(name), policy.join(name)).with_context(|| format!("cannot copy {}/{name}", ckpt.display()))?;
+    }
+    for (from, to) in [("metrics.jsonl", "metrics.jsonl"), (validate::FILE, validate::FILE), ("config.toml", "config.toml")] {
+        std::fs::copy(dir.join(from), out.join(to)).with_context(|| format!("cannot copy {}/{from}", dir.display()))?;
+    }
+    let record = serde_json::json!({
+        "run": r.name,
+        "seed": seed,
+        "version": chosen.version,
+        "env_steps": chosen.env_steps,
+        "selection": { "rule": validate::SELECTION_RULE, "validation": chosen, "window_mean_success": smoothed },
+        "summary": summary,
+    });
+    write_json(&out.join(TEST_FILE), &record)?;
+    Ok(summary.success_rate)
+}
+
+/// The one test-split evaluation of a planner: `test_episodes.csv` into `out`, the summary back.
+fn test_eval(args: &PlannerArgs, out: &Path, data: Option<&Path>) -> anyhow::Result<crowdnav_env::Summary> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let Built { mut env, mut planner, .. } = args.build(data, SplitArg::Test)?;
+    let bar = crate::output::progress(env.scenarios().len() as u64, "test");
+    let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| bar.inc(1));
+    bar.finish_and_clear();
+    let opts = crowdnav_env::MetricOptions::default();
+    let dt = env.config().time_step;
+    crate::eval::write_episodes_csv(&out.join(EPISODES_FILE), &records, dt, opts)?;
+    Ok(crowdnav_env::Summary::new(args.planner.name(), SplitArg::Test.name(), &records, dt, opts))
+}
+
+fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    write_atomic(path, |f| Ok(f.write_all(text.as_bytes())?))
+}
+
+/// Logs a finished result and, with `--commit`, commits its directory alone.
+fn finished(commit: bool, out: &Path, message: &str) -> anyhow::Result<()> {
+    tracing::info!("{message}: {}", out.display());
+    if !commit {
+        return Ok(());
+    }
+    let git = |args: &[&std::ffi::OsStr]| -> anyhow::Result<()> {
+        let status = std::process::Command::new("git").args(args).status().context("cannot run git")?;
+        ensure!(status.success(), "git {:?} failed ({status})", args);
+        Ok(())
+    };
+    git(&["add".as_ref(), "--".as_ref(), out.as_os_str()])?;
+    git(&["commit".as_ref(), "--quiet".as_ref(), "-m".as_ref(), message.as_ref(), "--".as_ref(), out.as_os_str()])
+}
+
+/// The metrics a table row reports, by their `Summary` JSON paths.
+const METRICS: [(&str, &str); 8] = [
+    ("success", "/success_rate"),
+    ("collision", "/collision_rate"),
+    ("timeout", "/timeout_rate"),
+    ("nav_time_s", "/nav_time_s/mean"),
+    ("path_length_m", "/path_length_m/mean"),
+    ("intrusion_pct", "/intrusion_ratio_pct/mean"),
+    ("min_intrusion_dist_m", "/intrusion_min_dist_m/mean"),
+    ("step_ms", "/step_compute_time_s/mean"),
+];
+
+/// One row of the report: a run over its seeds, or a baseline.
+#[derive(Debug, Serialize)]
+struct TableRow {
+    name: String,
+    label: String,
+    /// Seeds with a result, and the seeds listed.
+    seeds_done: usize,
+    seeds_listed: usize,
+    mean: Vec<(String, f64)>,
+    /// Sample standard deviation over seeds (n − 1); none with fewer than two.
+    std: Vec<(String, Option<f64>)>,
+    per_seed: Vec<serde_json::Value>,
+    paper: Option<PaperRow>,
+}
+
+fn metric(summary: &serde_json::Value, pointer: &str) -> f64 {
+    let v = summary.pointer(pointer).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    if pointer == "/step_compute_time_s/mean" { v * 1e3 } else { v }
+}
+
+fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
+}
+
+fn row(name: &str, label: &str, listed: usize, records: Vec<serde_json::Value>, paper: Option<PaperRow>) -> TableRow {
+    let values = |p: &str| records.iter().map(|r| metric(&r["summary"], p)).collect::<Vec<f64>>();
+    let mean = METRICS.iter().map(|(k, p)| (k.to_string(), mean_of(&values(p)))).collect();
+    let std = METRICS.iter().map(|(k, p)| (k.to_string(), sample_std(&values(p)))).collect();
+    let per_seed = records
+        .iter()
+        .map(|r| {
+            let mut m = serde_json::Map::new();
+            for key in ["seed", "version", "env_steps"] {
+                m.insert(key.into(), r[key].clone());
+            }
+            m.insert("validation_success".into(), r.pointer("/selection/validation/success_rate").cloned().unwrap_or_default());
+            for (k, p) in METRICS {
+                m.insert(k.into(), serde_json::json!(metric(&r["summary"], p)));
+            }
+            serde_json::Value::Object(m)
+        })
+        .collect();
+    TableRow { name: name.into(), label: label.into(), seeds_done: records.len(), seeds_listed: listed, mean, std, per_seed, paper }
+}
+
+fn mean_of(v: &[f64]) -> f64 {
+    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+}
+
+fn sample_std(v: &[f64]) -> Option<f64> {
+    (v.len() >= 2).then(|| {
+        let m = mean_of(v);
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+    })
+}
+
+fn report(e: &Experiment) -> anyhow::Result<()> {
+    let results = e.results_dir();
+    let mut rows = Vec::new();
+    for r in &e.runs {
+        let seeds = e.seeds(r);
+        let mut records = Vec::new();
+        for s in seeds {
+            let p = results.join(&r.name).join(format!("seed-{s}")).join(TEST_FILE);
+            if p.is_file() {
+                records.push(read_json(&p)?);
+            }
+        }
+        rows.push(row(&r.name, r.label.as_deref().unwrap_or(&r.name), seeds.len(), records, r.paper.clone()));
+    }
+    for b in &e.baselines {
+        let p = results.join(&b.name).join(TEST_FILE);
+        let records = if p.is_file() { vec![read_json(&p)?] } else { vec![] };
+        rows.push(row(&b.name, b.label.as_deref().unwrap_or(&b.name), 1, records, b.paper.clone()));
+    }
+    ensure!(rows.iter().any(|r| r.seeds_done > 0), "{}: no results yet; run `crowdnav experiment run` first", results.display());
+    std::fs::create_dir_all(&results)?;
+    let md = table_md(e, &rows);
+    write_atomic(&results.join("table.md"), |f| Ok(f.write_all(md.as_bytes())?))?;
+    write_json(&results.join("table.json"), &serde_json::json!({ "experiment": e.experiment.name, "selection_rule": validate::SELECTION_RULE, "rows": rows }))?;
+    let curves = curves(e, &results)?;
+    print!("{md}");
+    println!("wrote {}, {} and {}", results.join("table.md").display(), results.join("table.json").display(), curves.display());
+    Ok(())
+}
+
+fn table_md(e: &Experiment, rows: &[TableRow]) -> String {
+    let cell = |r: &TableRow, k: usize| -> String {
+        let m = r.mean[k].1;
+        if !m.is_finite() {
+            return "–".into();
+        }
+        let digits = if k < 3 { 3 } else { 2 };
+        match r.std[k].1 {
+            Some(s) => format!("{m:.digits$} ± {s:.digits$}"),
+            None => format!("{m:.digits$}"),
+        }
+    };
+    let paper = |r: &TableRow| match &r.paper {
+        Some(p) => format!("{:.2} / {:.2} / {:.2}", p.success, p.collision, p.timeout),
+        None => "–".into(),
+    };
+    let mut s = format!("# Experiment `{}`\n\n", e.experiment.name);
+    if !e.experiment.description.is_empty() {
+        s += &format!("{}\n\n", e.experiment.description.trim());
+    }
+    s += &format!(
+        "Test split, 58 episodes per seed; mean ± sample std over seeds. Checkpoint selection, on the validation split only: {}.\n\n",
+        validate::SELECTION_RULE
+    );
+    s += "| model | seeds | success | collision | time-out | nav time (s) | path (m) | intrusion (%) | step (ms) | paper s / c / t |\n";
+    s += "|---|---|---|---|---|---|---|---|---|---|\n";
+    for r in rows {
+        let seeds = if r.seeds_listed > 1 || r.seeds_done != 1 { format!("{}/{}", r.seeds_done, r.seeds_listed) } else { "–".into() };
+        let cells: Vec<String> = [0, 1, 2, 3, 4, 5, 7].iter().map(|&k| cell(r, k)).collect();
+        s += &format!("| {} | {seeds} | {} | {} |\n", r.label, cells.join(" | "), paper(r));
+    }
+    s += "\n## Per seed\n\n| model | seed | chosen version | env steps | validation success | test success | collision | time-out |\n|---|---|---|---|---|---|---|---|\n";
+    for r in rows.iter().filter(|r| r.per_seed.iter().any(|p| !p["seed"].is_null())) {
+        for p in &r.per_seed {
+            let f = |k: &str| p[k].as_f64().map_or("–".into(), |v| format!("{v:.3}"));
+            s += &format!("| {} | {} | {} | {} | {} | {} | {} | {} |\n", r.label, p["seed"], p["version"], p["env_steps"], f("validation_success"), f("success"), f("collision"), f("timeout"));
+        }
+    }
+    s
+}
+
+/// Mean over seeds at each x and the min–max band, for series that share their x points.
+fn over_seeds(series: &[Vec<(f64, f64)>]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let mut xs: Vec<f64> = series.iter().flat_map(|s| s.iter().map(|p| p.0)).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    let (mut mean, mut lo, mut hi) = (vec![], vec![], vec![]);
+    for &x in &xs {
+        let ys: Vec<f64> = series.iter().filter_map(|s| s.iter().find(|p| p.0 == x).map(|p| p.1)).filter(|y| y.is_finite()).collect();
+        mean.push(mean_of(&ys));
+        lo.push(ys.iter().copied().fold(f64::INFINITY, f64::min));
+        hi.push(ys.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    }
+    (xs, mean, lo, hi)
+}
+
+/// Validation success and training success per run, mean over seeds with the min–max band.
+fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
+    const COLOURS: [Rgb; 7] = [INK, SIGMA, GOAL, ALERT, PLAN, WARN, Rgb(0, 150, 160)];
+    let mut val = Vec::new();
+    let mut train = Vec::new();
+    for r in &e.runs {
+        let (mut v, mut t) = (vec![], vec![]);
+        for s in e.seeds(r) {
+            let dir = results.join(&r.name).join(format!("seed-{s}"));
+            if !dir.join(TEST_FILE).is_file() {
+                continue;
+            }
+            v.push(validate::read_rows(&dir)?.iter().filter(|row| row.split == "validation").map(|row| (row.env_steps as f64, row.success_rate)).collect::<Vec<_>>());
+            let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+            let pts = text
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .map(|m| (m["env_steps"].as_f64().unwrap_or(f64::NAN), m["success_rate"].as_f64().unwrap_or(f64::NAN)))
+                .collect();
+            t.push(pts);
+        }
+        val.push((r.label.clone().unwrap_or_else(|| r.name.clone()), over_seeds(&v)));
+        train.push(over_seeds(&t));
+    }
+    let (w, h) = (1200u32, 560u32);
+    let mut cv = Canvas { pm: Pixmap::new(w, h).expect("non-zero size"), k: 1.0 };
+    cv.pm.fill(Color::WHITE);
+    let hw = w as f32 / 2.0;
+    let colour = |i: usize| COLOURS[i % COLOURS.len()];
+    let vs: Vec<crate::plot::Series> = val.iter().enumerate().map(|(i, (name, c))| (name.as_str(), c.0.as_slice(), c.1.as_slice(), colour(i))).collect();
+    let vb: Vec<crate::plot::Band> = val.iter().enumerate().map(|(i, (_, c))| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(i))).collect();
+    crate::plot::panel(&mut cv, (0.0, 0.0, hw, h as f32), "validation success (mean, min-max over seeds)", &vs, &vb);
+    let ts: Vec<crate::plot::Series> = train.iter().enumerate().map(|(i, c)| ("", c.0.as_slice(), c.1.as_slice(), colour(i))).collect();
+    let tb: Vec<crate::plot::Band> = train.iter().enumerate().map(|(i, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(i))).collect();
+    crate::plot::panel(&mut cv, (hw, 0.0, hw, h as f32), "training success (stochastic, last 100 episodes)", &ts, &tb);
+    let out = results.join("curves.png");
+    let png = cv.pm.encode_png().context("PNG encoding failed")?;
+    write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_merge_table_by_table() {
+        let mut base: toml::Table = toml::from_str("[run]\nseed = 1\nnetwork = \"fast\"\n[env]\nprediction = \"none\"\n").unwrap();
+        let over: toml::Table = toml::from_str("[run]\nseed = 7\n[env.reward]\ndanger_penalty = \"speed-dependent\"\n").unwrap();
+        merge(&mut base, &over);
+        assert_eq!(base["run"]["seed"].as_integer(), Some(7));
+        assert_eq!(base["run"]["network"].as_str(), Some("fast"));
+        assert_eq!(base["env"]["prediction"].as_str(), Some("none"));
+        assert_eq!(base["env"]["reward"]["danger_penalty"].as_str(), Some("speed-dependent"));
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("crowdnav-exp-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn a_seed_config_carries_the_run_name_seed_and_budget_and_bad_files_name_the_field() {
+        let dir = temp("load");
+        std::fs::write(dir.join("base.toml"), "[run]\nnetwork = \"fast\"\n[ppo]\nlr = 3e-4\n").unwrap();
+        let file = dir.join("e.toml");
+        let text = format!(
+            "[experiment]\nname = \"t3\"\nseeds = [1, 2]\ntotal_env_steps = 5000\n\n[[run]]\nname = \"no-pred\"\nconfig = \"{}\"\n[run.overrides.env]\nprediction = \"none\"\n\n[[baseline]]\nname = \"human\"\nplanner = \"human-driver\"\n",
+            dir.join("base.toml").display()
+        );
+        std::fs::write(&file, &text).unwrap();
+        let e = Experiment::load(&file).unwrap();
+        let cfg: crate::config::Config = toml::from_str(&e.config_text(&e.runs[0], 2).unwrap()).unwrap();
+        assert_eq!((cfg.run.name.as_str(), cfg.run.seed, cfg.run.total_env_steps), ("t3-no-pred-s2", 2, 5000));
+        assert_eq!(cfg.ppo.lr, 3e-4);
+        let bad = |t: String, want: &str| {
+            std::fs::write(&file, t).unwrap();
+            let err = format!("{:#}", Experiment::load(&file).unwrap_err());
+            assert!(err.contains(want), "{err}");
+        };
+        bad(text.replace("prediction = \"none\"", "prediction = \"psychic\""), "psychic");
+        bad(text.replace("human-driver", "autopilot"), "allowed values are human-driver");
+        bad(text.replace("name = \"human\"", "name = \"no-pred\""), "used twice");
+        bad(text.replace("name = \"t3\"", "name = \"T 3\""), "experiment.name");
+        bad(text.replace("seeds = [1, 2]", "seeds = []"), "experiment.seeds");
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn the_report_row_is_the_mean_and_sample_std_over_seeds() {
+        let rec = |seed: u64, s: f64| serde_json::json!({"seed": seed, "version": 900, "env_steps": 864000, "summary": {"success_rate": s, "collision_rate": 1.0 - s, "timeout_rate": 0.0, "step_compute_time_s": {"mean": 0.0005}}});
+        let r = row("m", "M", 3, vec![rec(1, 0.9), rec(2, 0.95), rec(3, 1.0)], None);
+        assert!((r.mean[0].1 - 0.95).abs() < 1e-12);
+        assert!((r.std[0].1.unwrap() - 0.05).abs() < 1e-12);
+        assert!((r.mean[7].1 - 0.5).abs() < 1e-12, "step time in ms");
+        assert!(r.mean[3].1.is_nan(), "a metric a record lacks is missing, not zero");
+        assert_eq!(row("m", "M", 3, vec![rec(1, 0.9)], None).std[0].1, None);
+    }
+
+    #[test]
+    fn seeds_average_where_they_share_an_x() {
+        let (xs, mean, lo, hi) = over_seeds(&[vec![(1.0, 0.2), (2.0, 0.4)], vec![(1.0, 0.6), (2.0, 0.8), (3.0, 1.0)]]);
+        assert_eq!(xs, vec![1.0, 2.0, 3.0]);
+        assert!((mean[0] - 0.4).abs() < 1e-12 && (mean[2] - 1.0).abs() < 1e-12);
+        assert_eq!((lo[1], hi[1]), (0.4, 0.8));
+    }
+}
