@@ -112,6 +112,19 @@ pub struct Built {
 }
 
 impl PlannerArgs {
+    /// A trained policy under the settings it was trained with (its config, predictor, dropout).
+    pub fn policy(checkpoint: &Path) -> PlannerArgs {
+        PlannerArgs {
+            planner: PlannerArg::Policy,
+            speed_fraction: 0.8,
+            prediction: None,
+            predictor: None,
+            dropout: None,
+            config: None,
+            checkpoint: Some(checkpoint.to_path_buf()),
+        }
+    }
+
     /// Replaces a `grpc://` `--checkpoint` by the local copy pulled from the server, so that the
     /// rest only ever sees a path.
     pub fn fetch_remote_checkpoint(&mut self) -> anyhow::Result<()> {

@@ -11,7 +11,7 @@
 //! results/<experiment>/<run>/seed-<s>/{test.json, test_episodes.csv, metrics.jsonl,
 //!                                      validation.jsonl, config.toml, policy/{manifest.json, model.bpk}}
 //! results/<experiment>/<baseline>/{test.json, test_episodes.csv}
-//! results/<experiment>/{table.md, table.json, curves.png}            (report)
+//! results/<experiment>/{table.md, table.json, curves.png, path_length.png}   (report)
 //! ```
 
 use std::io::Write;
@@ -322,16 +322,7 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
     let (chosen, smoothed) = validate::select(&rows, SplitArg::Validation.name()).ok_or_else(|| anyhow::anyhow!("{}: no validated checkpoint", dir.display()))?;
     let ckpt = crowdnav_checkpoint::root_of(&dir).join(crowdnav_checkpoint::dir_name(chosen.version));
     tracing::info!("{} seed {seed}: chose v{} (validation success {:.3}, window mean {smoothed:.3}); evaluating it on the test split", r.name, chosen.version, chosen.success_rate);
-    let args = PlannerArgs {
-        planner: PlannerArg::Policy,
-        speed_fraction: 0.8,
-        prediction: None,
-        predictor: None,
-        dropout: None,
-        config: None,
-        checkpoint: Some(ckpt.clone()),
-    };
-    let summary = test_eval(&args, out, data)?;
+    let summary = test_eval(&PlannerArgs::policy(&ckpt), out, data)?;
     // The small artefacts; the chosen model without its optimizer state.
     let policy = out.join("policy");
     std::fs::create_dir_all(&policy)?;
@@ -476,13 +467,124 @@ fn report(e: &Experiment) -> anyhow::Result<()> {
     }
     ensure!(rows.iter().any(|r| r.seeds_done > 0), "{}: no results yet; run `crowdnav experiment run` first", results.display());
     std::fs::create_dir_all(&results)?;
-    let md = table_md(e, &rows);
+    let paths = path_lengths(e, &results)?;
+    let mut md = table_md(e, &rows);
+    md += &path_length_md(&paths);
     write_atomic(&results.join("table.md"), |f| Ok(f.write_all(md.as_bytes())?))?;
-    write_json(&results.join("table.json"), &serde_json::json!({ "experiment": e.experiment.name, "selection_rule": validate::SELECTION_RULE, "rows": rows }))?;
+    write_json(
+        &results.join("table.json"),
+        &serde_json::json!({ "experiment": e.experiment.name, "selection_rule": validate::SELECTION_RULE, "rows": rows, "path_length": paths }),
+    )?;
     let curves = curves(e, &results)?;
+    let figure = path_length_png(&paths, &results)?;
     print!("{md}");
-    println!("wrote {}, {} and {}", results.join("table.md").display(), results.join("table.json").display(), curves.display());
+    println!("wrote {}, {}, {} and {}", results.join("table.md").display(), results.join("table.json").display(), curves.display(), figure.display());
     Ok(())
+}
+
+/// Path length over a model's successful test episodes (all finished seeds pooled), with the
+/// 95 % confidence interval of the mean and Welch's t-test against the human driver, as the
+/// paper's path-length figure and its MPC-vs-human test.
+#[derive(Debug, Serialize)]
+struct PathLength {
+    label: String,
+    episodes: usize,
+    mean_m: f64,
+    ci95_m: f64,
+    /// Against the human driver's episodes (none for the driver itself or below 2 episodes).
+    welch_vs_human: Option<crate::stats::Welch>,
+}
+
+/// `path_length_m` of the successful episodes of one `test_episodes.csv`.
+fn successful_paths(csv: &Path) -> anyhow::Result<Vec<f64>> {
+    let text = std::fs::read_to_string(csv).with_context(|| format!("cannot read {}", csv.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| anyhow::anyhow!("{}: no column `{name}`", csv.display()));
+    let (outcome, path) = (col("outcome")?, col("path_length_m")?);
+    let mut out = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let cells: Vec<&str> = line.split(',').collect();
+        let cell = |k: usize| cells.get(k).copied().ok_or_else(|| anyhow::anyhow!("{}:{}: too few columns", csv.display(), i + 2));
+        if cell(outcome)? == "success" {
+            out.push(cell(path)?.parse::<f64>().with_context(|| format!("{}:{}: path_length_m", csv.display(), i + 2))?);
+        }
+    }
+    Ok(out)
+}
+
+fn path_lengths(e: &Experiment, results: &Path) -> anyhow::Result<Vec<PathLength>> {
+    let mut groups: Vec<(String, Vec<f64>, bool)> = Vec::new();
+    for r in &e.runs {
+        let mut v = Vec::new();
+        for s in e.seeds(r) {
+            let dir = results.join(&r.name).join(format!("seed-{s}"));
+            if dir.join(TEST_FILE).is_file() {
+                v.extend(successful_paths(&dir.join(EPISODES_FILE))?);
+            }
+        }
+        groups.push((r.label.clone().unwrap_or_else(|| r.name.clone()), v, false));
+    }
+    for b in &e.baselines {
+        let dir = results.join(&b.name);
+        let v = if dir.join(TEST_FILE).is_file() { successful_paths(&dir.join(EPISODES_FILE))? } else { vec![] };
+        groups.push((b.label.clone().unwrap_or_else(|| b.name.clone()), v, b.planner == PlannerArg::HumanDriver.name()));
+    }
+    let human: Option<Vec<f64>> = groups.iter().find(|g| g.2).map(|g| g.1.clone()).filter(|v| v.len() >= 2);
+    Ok(groups
+        .into_iter()
+        .filter(|(_, v, _)| v.len() >= 2)
+        .map(|(label, v, is_human)| {
+            let (mean, sd, n) = crate::stats::describe(&v);
+            let welch = human.as_ref().filter(|_| !is_human).map(|h| crate::stats::welch(&v, h));
+            PathLength { label, episodes: n, mean_m: mean, ci95_m: crate::stats::t_975(n as f64 - 1.0) * sd / (n as f64).sqrt(), welch_vs_human: welch }
+        })
+        .collect())
+}
+
+fn path_length_md(paths: &[PathLength]) -> String {
+    let mut s = String::from(
+        "\n## Path length (successful test episodes, seeds pooled)\n\nMean with its 95 % confidence interval; Welch's t-test of each model against the human driver (the paper: MPC min. collision prob. vs human, t = −4.121, p < 0.001).\n\n| model | episodes | path (m) | 95 % CI | t vs human | dof | p |\n|---|---|---|---|---|---|---|\n",
+    );
+    for p in paths {
+        let (t, dof, pv) = match &p.welch_vs_human {
+            Some(w) => (format!("{:.3}", w.t), format!("{:.1}", w.dof), format!("{:.2e}", w.p)),
+            None => ("–".into(), "–".into(), "–".into()),
+        };
+        s += &format!("| {} | {} | {:.2} | ± {:.2} | {t} | {dof} | {pv} |\n", p.label, p.episodes, p.mean_m, p.ci95_m);
+    }
+    s
+}
+
+/// The path-length figure: one row per model, the mean as a dot and its 95 % CI as a bar.
+fn path_length_png(paths: &[PathLength], results: &Path) -> anyhow::Result<PathBuf> {
+    let (w, row_h, left) = (1100u32, 28.0f32, 420.0f32);
+    let h = (80.0 + row_h * paths.len() as f32) as u32;
+    let mut cv = Canvas { pm: Pixmap::new(w, h).expect("non-zero size"), k: 1.0 };
+    cv.pm.fill(Color::WHITE);
+    let lo = paths.iter().map(|p| p.mean_m - p.ci95_m).fold(f64::INFINITY, f64::min).floor() - 1.0;
+    let hi = paths.iter().map(|p| p.mean_m + p.ci95_m).fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
+    let (px0, pw) = (left, w as f32 - left - 30.0);
+    let x = |v: f64| px0 + pw * ((v - lo) / (hi - lo)) as f32;
+    cv.text(10, 8, "path length of successful test episodes: mean and 95% CI (m)", 2, INK);
+    let axis_y = 40.0 + row_h * paths.len() as f32;
+    cv.fill_rect(px0, axis_y, pw, 1.0, INK);
+    let mut tick = lo.ceil();
+    while tick <= hi {
+        cv.fill_rect(x(tick), 40.0, 1.0, axis_y - 40.0, crate::render::GRID);
+        cv.text(x(tick) as i32 - 8, axis_y as i32 + 6, &format!("{tick:.0}"), 1, INK);
+        tick += if hi - lo > 20.0 { 5.0 } else { 1.0 };
+    }
+    for (i, p) in paths.iter().enumerate() {
+        let y = 40.0 + row_h * (i as f32 + 0.5);
+        cv.text(10, y as i32 - 4, &p.label, 1, INK);
+        cv.fill_rect(x(p.mean_m - p.ci95_m), y - 1.0, x(p.mean_m + p.ci95_m) - x(p.mean_m - p.ci95_m), 3.0, SIGMA);
+        cv.fill_circle((x(p.mean_m), y + 0.5), 5.0, INK, 1.0);
+    }
+    let out = results.join("path_length.png");
+    let png = cv.pm.encode_png().context("PNG encoding failed")?;
+    write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
+    Ok(out)
 }
 
 fn table_md(e: &Experiment, rows: &[TableRow]) -> String {
@@ -544,9 +646,10 @@ fn over_seeds(series: &[Vec<(f64, f64)>]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<
 /// Validation success and training success per run, mean over seeds with the min–max band.
 fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
     const COLOURS: [Rgb; 7] = [INK, SIGMA, GOAL, ALERT, PLAN, WARN, Rgb(0, 150, 160)];
+    // Runs without a finished seed are left out; each run keeps its colour by its place in the file.
     let mut val = Vec::new();
     let mut train = Vec::new();
-    for r in &e.runs {
+    for (k, r) in e.runs.iter().enumerate() {
         let (mut v, mut t) = (vec![], vec![]);
         for s in e.seeds(r) {
             let dir = results.join(&r.name).join(format!("seed-{s}"));
@@ -562,20 +665,23 @@ fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
                 .collect();
             t.push(pts);
         }
-        val.push((r.label.clone().unwrap_or_else(|| r.name.clone()), over_seeds(&v)));
-        train.push(over_seeds(&t));
+        if v.is_empty() {
+            continue;
+        }
+        val.push((k, r.label.clone().unwrap_or_else(|| r.name.clone()), over_seeds(&v)));
+        train.push((k, over_seeds(&t)));
     }
     let (w, h) = (1200u32, 560u32);
     let mut cv = Canvas { pm: Pixmap::new(w, h).expect("non-zero size"), k: 1.0 };
     cv.pm.fill(Color::WHITE);
     let hw = w as f32 / 2.0;
     let colour = |i: usize| COLOURS[i % COLOURS.len()];
-    let vs: Vec<crate::plot::Series> = val.iter().enumerate().map(|(i, (name, c))| (name.as_str(), c.0.as_slice(), c.1.as_slice(), colour(i))).collect();
-    let vb: Vec<crate::plot::Band> = val.iter().enumerate().map(|(i, (_, c))| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(i))).collect();
-    crate::plot::panel(&mut cv, (0.0, 0.0, hw, h as f32), "validation success (mean, min-max over seeds)", &vs, &vb);
-    let ts: Vec<crate::plot::Series> = train.iter().enumerate().map(|(i, c)| ("", c.0.as_slice(), c.1.as_slice(), colour(i))).collect();
-    let tb: Vec<crate::plot::Band> = train.iter().enumerate().map(|(i, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(i))).collect();
-    crate::plot::panel(&mut cv, (hw, 0.0, hw, h as f32), "training success (stochastic, last 100 episodes)", &ts, &tb);
+    let vs: Vec<crate::plot::Series> = val.iter().map(|(i, name, c)| (name.as_str(), c.0.as_slice(), c.1.as_slice(), colour(*i))).collect();
+    let vb: Vec<crate::plot::Band> = val.iter().map(|(i, _, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(*i))).collect();
+    crate::plot::panel(&mut cv, (0.0, 0.0, hw, h as f32), "validation success, seed band", &vs, &vb);
+    let ts: Vec<crate::plot::Series> = train.iter().map(|(i, c)| ("", c.0.as_slice(), c.1.as_slice(), colour(*i))).collect();
+    let tb: Vec<crate::plot::Band> = train.iter().map(|(i, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(*i))).collect();
+    crate::plot::panel(&mut cv, (hw, 0.0, hw, h as f32), "training success, seed band", &ts, &tb);
     let out = results.join("curves.png");
     let png = cv.pm.encode_png().context("PNG encoding failed")?;
     write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
@@ -629,6 +735,23 @@ mod tests {
         bad(text.replace("name = \"t3\"", "name = \"T 3\""), "experiment.name");
         bad(text.replace("seeds = [1, 2]", "seeds = []"), "experiment.seeds");
         std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn the_committed_experiments_and_run_configs_load() {
+        let files = |dir: &str| {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+            v.sort();
+            v
+        };
+        let experiments = files("experiments");
+        assert!(!experiments.is_empty());
+        for f in experiments {
+            Experiment::load(&f).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+        }
+        for f in files("deploy/configs").into_iter().chain([PathBuf::from("deploy/local.toml")]) {
+            crate::config::Config::load(Some(&f)).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+        }
     }
 
     #[test]

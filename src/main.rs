@@ -13,6 +13,7 @@ mod remote;
 mod render;
 mod router;
 mod scenarios;
+mod stats;
 mod train;
 mod validate;
 

@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::Context;
 use crowdnav_env::{MetricOptions, Summary};
 
-use crate::eval::{Built, PlannerArg, PlannerArgs};
+use crate::eval::{Built, PlannerArgs};
 use crate::output::Format;
 use crate::scenarios::SplitArg;
 
@@ -88,16 +88,7 @@ pub fn read_rows(run_dir: &Path) -> anyhow::Result<Vec<Row>> {
 }
 
 fn evaluate(dir: &Path, split: SplitArg, data: Option<&Path>) -> anyhow::Result<Summary> {
-    let args = PlannerArgs {
-        planner: PlannerArg::Policy,
-        speed_fraction: 0.8,
-        prediction: None,
-        predictor: None,
-        dropout: None,
-        config: None,
-        checkpoint: Some(dir.to_path_buf()),
-    };
-    let Built { mut env, mut planner, .. } = args.build(data, split)?;
+    let Built { mut env, mut planner, .. } = PlannerArgs::policy(dir).build(data, split)?;
     let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| {});
     Ok(Summary::new("policy", split.name(), &records, env.config().time_step, MetricOptions::default()))
 }
@@ -107,7 +98,7 @@ fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
     let every = args.every.max(1);
     // The newest joins only in a one-off pass: when following, every checkpoint is the newest
     // once, and `--every` would mean nothing.
-    let pick = |k: usize, n: usize| k % every == 0 || (k + 1 == n && !args.follow);
+    let pick = |k: usize, n: usize| k.is_multiple_of(every) || (k + 1 == n && !args.follow);
     validate_run(&args.run_dir, args.split, pick, args.format, data)
 }
 
@@ -159,6 +150,15 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
             if added == 0 {
                 eprintln!("nothing new to evaluate in {}", args.run_dir.display());
             }
+            if let Some((row, window)) = select(&read_rows(&args.run_dir)?, args.split.name()) {
+                tracing::info!(
+                    "the selection rule chooses version {} ({} success {:.3}, window mean {window:.3}): {}",
+                    row.version,
+                    row.split,
+                    row.success_rate,
+                    SELECTION_RULE
+                );
+            }
             return Ok(());
         }
         std::thread::sleep(Duration::from_secs(15));
@@ -185,10 +185,15 @@ mod tests {
 
     #[test]
     fn a_lone_spike_loses_to_a_good_neighbourhood() {
-        let rows = [row(50, 0.6, 0.4), row(100, 1.0, 0.0), row(150, 0.6, 0.4), row(200, 0.9, 0.1), row(250, 0.94, 0.06), row(300, 0.9, 0.1)];
+        let rows = [row(50, 0.6, 0.4), row(100, 1.0, 0.0), row(150, 0.6, 0.4), row(200, 0.9, 0.1), row(250, 0.94, 0.06), row(300, 0.8, 0.2)];
         let (chosen, smoothed) = select(&rows, "validation").unwrap();
         assert_eq!(chosen.version, 250);
-        assert!((smoothed - 2.74 / 3.0).abs() < 1e-12);
+        assert!((smoothed - 2.64 / 3.0).abs() < 1e-12);
+        // An end has one neighbour: its window is two checkpoints.
+        let rows = [row(50, 0.5, 0.5), row(100, 0.9, 0.1), row(150, 0.96, 0.04)];
+        let (chosen, smoothed) = select(&rows, "validation").unwrap();
+        assert_eq!(chosen.version, 150);
+        assert!((smoothed - 0.93).abs() < 1e-12);
     }
 
     #[test]

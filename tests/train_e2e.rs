@@ -118,20 +118,23 @@ fn two_actors_train_checkpoint_and_resume() {
 }
 
 #[test]
-fn same_seed_one_actor_gives_identical_losses() {
-    let run_once = |tag: &str| {
+fn same_seed_gives_identical_losses_with_one_actor_and_with_two() {
+    // With two actors the chunks of an update arrive in either order; the update must not care.
+    let run_once = |tag: &str, actors: usize, steps: u64| {
         let dir = temp_dir(tag);
-        let cfg = config(&dir, tag, 1);
+        let cfg = config(&dir, tag, actors);
         let run = dir.join("run");
-        train(&cfg, &run, 32, false);
+        train(&cfg, &run, steps, false);
         let m = metrics(&run);
         std::fs::remove_dir_all(dir).ok();
         m.iter().map(|l| (l["policy_loss"].as_f64().unwrap(), l["value_loss"].as_f64().unwrap())).collect::<Vec<_>>()
     };
-    let a = run_once("det-a");
-    let b = run_once("det-b");
+    let a = run_once("det-a", 1, 32);
     assert_eq!(a.len(), 2);
-    assert_eq!(a, b);
+    assert_eq!(a, run_once("det-b", 1, 32));
+    let two = run_once("det-2a", 2, 32 * 4);
+    assert_eq!(two.len(), 4);
+    assert_eq!(two, run_once("det-2b", 2, 32 * 4));
 }
 
 #[test]
