@@ -28,12 +28,17 @@ impl Config {
     pub fn load(path: Option<&Path>) -> anyhow::Result<Config> {
         let Some(path) = path else { return Ok(Config::default()) };
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
-        let cfg: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        cfg.env.validate().with_context(|| format!("{}", path.display()))?;
-        cfg.ppo.validate().with_context(|| format!("{}", path.display()))?;
-        cfg.zenoh.validate().with_context(|| format!("{}", path.display()))?;
-        cfg.learner.validate().with_context(|| format!("{}", path.display()))?;
-        cfg.actor.validate().with_context(|| format!("{}", path.display()))?;
+        Config::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and checks config text; `origin` (a file name) prefixes every error.
+    pub fn parse(text: &str, origin: &str) -> anyhow::Result<Config> {
+        let cfg: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.env.validate().with_context(|| origin.to_string())?;
+        cfg.ppo.validate().with_context(|| origin.to_string())?;
+        cfg.zenoh.validate().with_context(|| origin.to_string())?;
+        cfg.learner.validate().with_context(|| origin.to_string())?;
+        cfg.actor.validate().with_context(|| origin.to_string())?;
         Ok(cfg)
     }
 }

@@ -194,12 +194,7 @@ impl Experiment {
         run.insert("seed".into(), toml::Value::Integer(i64::try_from(seed).context("seed above i64::MAX")?));
         run.insert("total_env_steps".into(), toml::Value::Integer(i64::try_from(self.steps(r)).context("total_env_steps above i64::MAX")?));
         let text = toml::to_string(&table)?;
-        let cfg: crate::config::Config = toml::from_str(&text).map_err(|err| anyhow::anyhow!("{} with the overrides: {err}", r.config.display()))?;
-        cfg.env.validate()?;
-        cfg.ppo.validate()?;
-        cfg.learner.validate()?;
-        cfg.actor.validate()?;
-        cfg.zenoh.validate()?;
+        crate::config::Config::parse(&text, &format!("{} with the overrides", r.config.display()))?;
         Ok(text)
     }
 }
@@ -377,16 +372,16 @@ fn finished(commit: bool, out: &Path, message: &str) -> anyhow::Result<()> {
     git(&["commit".as_ref(), "--quiet".as_ref(), "-m".as_ref(), message.as_ref(), "--".as_ref(), out.as_os_str()])
 }
 
-/// The metrics a table row reports, by their `Summary` JSON paths.
-const METRICS: [(&str, &str); 8] = [
-    ("success", "/success_rate"),
-    ("collision", "/collision_rate"),
-    ("timeout", "/timeout_rate"),
-    ("nav_time_s", "/nav_time_s/mean"),
-    ("path_length_m", "/path_length_m/mean"),
-    ("intrusion_pct", "/intrusion_ratio_pct/mean"),
-    ("min_intrusion_dist_m", "/intrusion_min_dist_m/mean"),
-    ("step_ms", "/step_compute_time_s/mean"),
+/// The metrics a table row reports: name, `Summary` JSON path, unit factor.
+const METRICS: [(&str, &str, f64); 8] = [
+    ("success", "/success_rate", 1.0),
+    ("collision", "/collision_rate", 1.0),
+    ("timeout", "/timeout_rate", 1.0),
+    ("nav_time_s", "/nav_time_s/mean", 1.0),
+    ("path_length_m", "/path_length_m/mean", 1.0),
+    ("intrusion_pct", "/intrusion_ratio_pct/mean", 1.0),
+    ("min_intrusion_dist_m", "/intrusion_min_dist_m/mean", 1.0),
+    ("step_ms", "/step_compute_time_s/mean", 1e3),
 ];
 
 /// One row of the report: a run over its seeds, or a baseline.
@@ -404,9 +399,8 @@ struct TableRow {
     paper: Option<PaperRow>,
 }
 
-fn metric(summary: &serde_json::Value, pointer: &str) -> f64 {
-    let v = summary.pointer(pointer).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
-    if pointer == "/step_compute_time_s/mean" { v * 1e3 } else { v }
+fn metric(summary: &serde_json::Value, pointer: &str, scale: f64) -> f64 {
+    summary.pointer(pointer).and_then(|v| v.as_f64()).map_or(f64::NAN, |v| v * scale)
 }
 
 fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
@@ -415,9 +409,9 @@ fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
 }
 
 fn row(name: &str, label: &str, listed: usize, records: Vec<serde_json::Value>, paper: Option<PaperRow>) -> TableRow {
-    let values = |p: &str| records.iter().map(|r| metric(&r["summary"], p)).collect::<Vec<f64>>();
-    let mean = METRICS.iter().map(|(k, p)| (k.to_string(), mean_of(&values(p)))).collect();
-    let std = METRICS.iter().map(|(k, p)| (k.to_string(), sample_std(&values(p)))).collect();
+    let values = |p: &str, scale: f64| records.iter().map(|r| metric(&r["summary"], p, scale)).collect::<Vec<f64>>();
+    let mean = METRICS.iter().map(|&(k, p, f)| (k.to_string(), mean_of(&values(p, f)))).collect();
+    let std = METRICS.iter().map(|&(k, p, f)| (k.to_string(), sample_std(&values(p, f)))).collect();
     let per_seed = records
         .iter()
         .map(|r| {
@@ -426,8 +420,8 @@ fn row(name: &str, label: &str, listed: usize, records: Vec<serde_json::Value>, 
                 m.insert(key.into(), r[key].clone());
             }
             m.insert("validation_success".into(), r.pointer("/selection/validation/success_rate").cloned().unwrap_or_default());
-            for (k, p) in METRICS {
-                m.insert(k.into(), serde_json::json!(metric(&r["summary"], p)));
+            for (k, p, f) in METRICS {
+                m.insert(k.into(), serde_json::json!(metric(&r["summary"], p, f)));
             }
             serde_json::Value::Object(m)
         })
