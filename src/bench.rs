@@ -282,9 +282,9 @@ pub struct TrainBenchArgs {
     /// PPO updates to time (the first one, with process start-up, is not counted).
     #[arg(long, default_value_t = 6)]
     updates: u64,
-    /// Override the config's network.
-    #[arg(long, value_enum)]
-    network: Option<crate::train::Network>,
+    /// Override the config's network: paper or fast.
+    #[arg(long, value_parser = crowdnav_policy::Network::parse)]
+    network: Option<crowdnav_policy::Network>,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -370,7 +370,7 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     let update_s_mean = timed.iter().map(|l| f(l, "update_s")).sum::<f64>() / timed.len() as f64;
 
     let mut env = cfg.env.clone();
-    crate::train::predictor_for(&mut env, &cfg.run, data)?;
+    crate::train::resolve_predictor(&mut env, &cfg.run)?;
     let policy = cfg.run.policy_config(env.features_per_pedestrian());
     // HBS averages (design doc): 7.6 present, 4.1 visible pedestrians per step.
     let flops_acting = policy.flops_per_step(&[4]) as f64;

@@ -9,7 +9,8 @@ use anyhow::Context;
 use clap::ValueEnum;
 use crowdnav_env::{CrowdEnv, Scenario, EnvConfig, EpisodeRecord, GoalSeek, HumanDriver, MetricOptions, Planner, PredictionMode, Summary, TrajectoryPredictor};
 use crowdnav_mpc::{MpcHandle, MpcVariant};
-use crowdnav_predictor::{DropoutMode, PredictorOptions, Pretrained};
+use crowdnav_policy::TrainedPolicy;
+use crowdnav_predictor::{DropoutMode, PredictorOptions, PredictorSpec, Pretrained};
 
 use crate::config::{Config, load_scenarios};
 use crate::output::{Format, print_table, progress};
@@ -68,8 +69,15 @@ pub enum PredictionArg {
     Inferred,
 }
 
-/// The models `--predictor` knows by name (anything else must be a weights file).
-pub const PREDICTOR_NAMES: &str = "uaw-pcg, pcg-itsc2023 (alias pcg), crowdnav-uaw-pcg, crowdnav-pcg";
+impl PredictionArg {
+    fn mode(self) -> PredictionMode {
+        match self {
+            PredictionArg::None => PredictionMode::None,
+            PredictionArg::Truth => PredictionMode::Truth,
+            PredictionArg::Inferred => PredictionMode::Inferred,
+        }
+    }
+}
 
 /// How to build the env and the planner: shared by `eval` and `render`.
 #[derive(clap::Args, Debug, Clone)]
@@ -81,12 +89,12 @@ pub struct PlannerArgs {
     #[arg(long, default_value_t = 0.8, value_name = "F")]
     pub speed_fraction: f32,
     /// Source of the pedestrians' predicted future (overrides the config's env.prediction; MPC
-    /// planners default to `truth`).
+    /// planners default to `truth`, and naming a --predictor means `inferred`).
     #[arg(long, value_enum)]
     pub prediction: Option<PredictionArg>,
     /// The trained predictor of `--prediction inferred`: uaw-pcg (the authors' UAW-PCG, with
     /// covariances), pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg, or a safetensors weights file
-    /// [default: uaw-pcg].
+    /// [default: a policy's training predictor, else uaw-pcg].
     #[arg(long, value_name = "NAME|PATH")]
     pub predictor: Option<String>,
     /// The predictor's dropout at inference: `on` as the authors ran it, `off`, or `seeded`
@@ -100,8 +108,12 @@ pub struct PlannerArgs {
     /// `--planner policy`: a run directory, its checkpoints/, a `latest` file or a version dir;
     /// or a gRPC server, grpc://HOST:PORT[/VERSION] (its latest without VERSION), pulled into the
     /// user cache first (token from $CROWDNAV_GRPC_TOKEN; grpcs:// with $CROWDNAV_GRPC_CA for TLS).
-    #[arg(long, value_name = "PATH|URL")]
+    #[arg(long, value_name = "PATH|URL", conflicts_with = "pretrained")]
     pub checkpoint: Option<PathBuf>,
+    /// `--planner policy`: a policy that ships with crowdnav, by name (`crowdnav policies` lists
+    /// them with the rows they scored).
+    #[arg(long, value_name = "NAME")]
+    pub pretrained: Option<String>,
 }
 
 /// An env with its planner; `mpc` gives the MPC planners' per-step statistics.
@@ -122,6 +134,7 @@ impl PlannerArgs {
             dropout: None,
             config: None,
             checkpoint: Some(checkpoint.to_path_buf()),
+            pretrained: None,
         }
     }
 
@@ -134,27 +147,28 @@ impl PlannerArgs {
         Ok(())
     }
 
-    /// The env config this planner runs under: the file's, with the CLI overrides.
+    /// The env config this planner runs under: the file's (a policy's training env without
+    /// one), with the CLI overrides.
     pub fn env_config(&self) -> anyhow::Result<EnvConfig> {
-        let mut env = self.base_config()?.env;
-        if self.planner.mpc().is_some() && self.prediction.is_none() && env.prediction == PredictionMode::None {
+        let trained = self.trained_policy()?;
+        let mut env = match (&self.config, &trained) {
+            (None, Some(policy)) => policy.spec.env.clone(),
+            _ => Config::load(self.config.as_deref())?.env,
+        };
+        match (self.prediction, &self.predictor) {
+            (Some(p), _) => env.prediction = p.mode(),
+            // A user who names a predictor wants it used.
+            (None, Some(_)) => env.prediction = PredictionMode::Inferred,
             // An MPC needs forecasts; without a trained predictor the data's own future is used.
-            env.prediction = PredictionMode::Truth;
-        }
-        if let Some(p) = self.prediction {
-            env.prediction = match p {
-                PredictionArg::None => PredictionMode::None,
-                PredictionArg::Truth => PredictionMode::Truth,
-                PredictionArg::Inferred => PredictionMode::Inferred,
-            };
+            (None, None) if self.planner.mpc().is_some() && env.prediction == PredictionMode::None => env.prediction = PredictionMode::Truth,
+            (None, None) => {}
         }
         env.human_driver = self.planner == PlannerArg::HumanDriver;
         if env.human_driver && env.prediction != PredictionMode::None {
             anyhow::bail!("--planner human-driver replays the log in the no-prediction env; drop --prediction");
         }
         if env.prediction == PredictionMode::Inferred {
-            // The observation layout and the reward follow the model: covariances or not.
-            env.uncertainty_aware = self.predictor_uncertainty_aware()?;
+            self.predictor_spec(trained.as_ref())?.configure(&mut env)?;
         } else if let Some(p) = &self.predictor {
             anyhow::bail!("--predictor {p} is the model of `--prediction inferred`, but the prediction is `{}`", env.prediction.name());
         }
@@ -165,55 +179,42 @@ impl PlannerArgs {
         Ok(env)
     }
 
-    /// The training configuration stored in `--checkpoint` (for `--planner policy`).
-    fn trained_config(&self) -> anyhow::Result<Option<Config>> {
+    /// The policy of `--planner policy` (its spec and weights), from --checkpoint or --pretrained.
+    fn trained_policy(&self) -> anyhow::Result<Option<TrainedPolicy>> {
         if self.planner != PlannerArg::Policy {
+            anyhow::ensure!(
+                self.checkpoint.is_none() && self.pretrained.is_none(),
+                "--checkpoint and --pretrained choose the policy of `--planner policy`, not of `--planner {}`",
+                self.planner.name()
+            );
             return Ok(None);
         }
-        let path = self.checkpoint.as_ref().ok_or_else(|| {
-            anyhow::anyhow!("--planner policy needs --checkpoint PATH (a run dir, its checkpoints/, latest, or a version dir)")
-        })?;
-        let (_, manifest) = crowdnav_learner::checkpoint::read_manifest(path)?;
-        let cfg: Config = toml::from_str(&manifest.config_toml).with_context(|| format!("{}: its training config", path.display()))?;
-        Ok(Some(cfg))
-    }
-
-    /// `--config`, or else the checkpoint's training config, or else the defaults.
-    fn base_config(&self) -> anyhow::Result<Config> {
-        match (&self.config, self.trained_config()?) {
-            (None, Some(trained)) => Ok(trained),
-            _ => Config::load(self.config.as_deref()),
+        match (&self.checkpoint, &self.pretrained) {
+            (Some(path), _) => TrainedPolicy::load(path).map(Some),
+            (None, Some(name)) => crate::pretrained::find(name)?.policy().map(Some),
+            (None, None) => anyhow::bail!(
+                "--planner policy needs --checkpoint PATH (a run dir, its checkpoints/, latest, or a version dir) or --pretrained NAME (one of: {})",
+                crate::pretrained::names()
+            ),
         }
     }
 
-    /// The `--predictor` model (name or weights path); a policy defaults to its training one.
-    pub fn predictor_name(&self) -> String {
-        self.predictor
-            .clone()
-            .or_else(|| self.trained_config().ok().flatten().and_then(|c| c.run.predictor))
-            .unwrap_or_else(|| "uaw-pcg".into())
+    /// The `--predictor` model; a policy defaults to its training one, anything else to UAW-PCG.
+    fn predictor_spec(&self, trained: Option<&TrainedPolicy>) -> anyhow::Result<PredictorSpec> {
+        let name = match (&self.predictor, trained.and_then(|t| t.spec.predictor.as_ref())) {
+            (Some(name), _) => name.as_str(),
+            (None, Some(p)) => p.name.as_str(),
+            (None, None) => return Ok(PredictorSpec::Pretrained(Pretrained::UawPcg)),
+        };
+        PredictorSpec::parse(name).context("--predictor")
     }
 
     /// The `--dropout` mode; a policy defaults to the one it was trained with (so that it sees
     /// the forecasts it learned from).
     pub fn dropout(&self) -> DropoutMode {
-        self.dropout.or_else(|| self.trained_config().ok().flatten().map(|c| c.run.predictor_dropout)).unwrap_or(DropoutMode::On)
-    }
-
-    /// Whether the `--predictor` model has meaningful covariances, without loading it.
-    fn predictor_uncertainty_aware(&self) -> anyhow::Result<bool> {
-        let name = self.predictor_name();
-        let name = name.as_str();
-        if let Some(p) = Pretrained::parse(name) {
-            return Ok(p.uncertainty_aware());
-        }
-        let path = Path::new(name);
-        if !path.is_file() {
-            anyhow::bail!("--predictor {name}: no such model; give one of {PREDICTOR_NAMES}, or a safetensors weights file");
-        }
-        crowdnav_predictor::weights::metadata_flag(path, "uncertainty_aware").ok_or_else(|| {
-            anyhow::anyhow!("--predictor {name}: the weights file does not say whether the model is uncertainty-aware (metadata `uncertainty_aware`)")
-        })
+        self.dropout
+            .or_else(|| self.trained_policy().ok().flatten().and_then(|t| t.spec.predictor.map(|p| p.dropout)))
+            .unwrap_or(DropoutMode::On)
     }
 
     /// The trained predictor of `--prediction inferred` (None for the other modes).
@@ -221,9 +222,9 @@ impl PlannerArgs {
         if cfg.prediction != PredictionMode::Inferred {
             return Ok(None);
         }
-        let name = self.predictor_name();
+        let spec = self.predictor_spec(self.trained_policy()?.as_ref())?;
         let opts = PredictorOptions { dropout: self.dropout(), ..PredictorOptions::default() };
-        let p = crowdnav_predictor::load_trajectory_predictor(&name, data, &opts).with_context(|| format!("--predictor {name}"))?;
+        let p = spec.load(data, &opts).with_context(|| format!("--predictor {spec}"))?;
         tracing::debug!("predictor {} (uncertainty-aware: {}, dropout {:?})", p.name(), p.uncertainty_aware(), opts.dropout);
         Ok(Some(p))
     }
@@ -233,8 +234,8 @@ impl PlannerArgs {
             PlannerArg::HumanDriver => (Box::new(HumanDriver), None),
             PlannerArg::GoalSeek => (Box::new(GoalSeek { speed_fraction: self.speed_fraction }), None),
             PlannerArg::Policy => {
-                let path = self.checkpoint.as_ref().expect("checked by env_config");
-                (Box::new(crate::policy_planner::PolicyPlanner::load(path)?), None)
+                let policy = self.trained_policy()?.expect("checked by env_config");
+                (Box::new(policy.planner()?), None)
             }
             p => {
                 let variant = p.mpc().expect("the other planners are MPC");
@@ -255,11 +256,8 @@ impl PlannerArgs {
 
     /// Like `build`, over a given scenario list (`data` locates the authors' predictor weights).
     pub fn build_list(&self, data: Option<&Path>, list: Arc<Vec<Arc<Scenario>>>) -> anyhow::Result<Built> {
-        let mut cfg = self.env_config()?;
+        let cfg = self.env_config()?;
         let predictor = self.trained_predictor(&cfg, data)?;
-        if let Some(p) = &predictor {
-            cfg.uncertainty_aware = p.uncertainty_aware();
-        }
         let env = CrowdEnv::new(cfg, list, predictor)?;
         let (planner, mpc) = self.planner()?;
         Ok(Built { env, planner, mpc })

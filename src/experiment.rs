@@ -42,6 +42,24 @@ pub enum Command {
     ///
     /// Example: crowdnav experiment report experiments/table3.toml
     Report(ReportArgs),
+    /// Ship one policy per run: of its finished seeds, the one whose chosen checkpoint has the
+    /// best validation success, into policies/<run>/ (compiled into the next build; see
+    /// `crowdnav policies`).
+    ///
+    /// Example: crowdnav experiment ship experiments/table3.toml --only drl-uaw-pcg
+    Ship(ShipArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ShipArgs {
+    /// The experiment file.
+    file: PathBuf,
+    /// Only these runs (by name; repeat the flag for more).
+    #[arg(long, value_name = "NAME")]
+    only: Vec<String>,
+    /// Where the shipped policies go (the directory build.rs compiles in).
+    #[arg(long, value_name = "DIR", default_value = "policies")]
+    to: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -223,6 +241,7 @@ impl BaselineSpec {
             dropout,
             config: self.config.clone(),
             checkpoint: None,
+            pretrained: None,
         };
         args.env_config()?;
         Ok(args)
@@ -252,7 +271,80 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
     match cmd {
         Command::Run(a) => run_all(&a, data),
         Command::Report(a) => report(&Experiment::load(&a.file)?),
+        Command::Ship(a) => ship(&a),
     }
+}
+
+/// How `ship` picks a run's seed, in words (recorded in every `shipped.json`).
+const SHIP_RULE: &str = "of the finished seeds, the highest validation success of the chosen checkpoint; ties: the higher \
+     window mean, then the lower validation collision rate, then the lower seed";
+
+fn ship(args: &ShipArgs) -> anyhow::Result<()> {
+    let e = Experiment::load(&args.file)?;
+    for o in &args.only {
+        ensure!(e.runs.iter().any(|r| &r.name == o), "--only {o}: no run of that name in {}", args.file.display());
+    }
+    let results = e.results_dir();
+    for r in e.runs.iter().filter(|r| args.only.is_empty() || args.only.contains(&r.name)) {
+        let mut done = Vec::new();
+        for &seed in e.seeds(r) {
+            let p = results.join(&r.name).join(format!("seed-{seed}")).join(TEST_FILE);
+            if p.is_file() {
+                done.push((seed, read_json(&p)?));
+            }
+        }
+        let key = |v: &serde_json::Value| {
+            let f = |p: &str| v.pointer(p).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+            (f("/selection/validation/success_rate"), f("/selection/window_mean_success"), -f("/selection/validation/collision_rate"))
+        };
+        // `max_by` keeps the last of equals: iterate seeds high to low so that the lower wins.
+        let Some((seed, record)) = done.iter().rev().max_by(|a, b| key(&a.1).partial_cmp(&key(&b.1)).unwrap_or(std::cmp::Ordering::Equal)) else {
+            tracing::warn!("{}: no finished seed, nothing shipped", r.name);
+            continue;
+        };
+        let from = results.join(&r.name).join(format!("seed-{seed}")).join("policy");
+        let policy = crowdnav_policy::TrainedPolicy::load(&from)?;
+        let (_, mut manifest) = crowdnav_checkpoint::read_manifest(&from)?;
+        // The spec written out (format 2); the optimizer state stays behind.
+        manifest.format = crowdnav_checkpoint::FORMAT;
+        manifest.policy = Some(serde_json::to_value(&policy.spec)?);
+        manifest.files.retain(|(n, _)| n == crowdnav_checkpoint::MODEL_FILE);
+        let rates = |v: &serde_json::Value| -> anyhow::Result<crate::pretrained::Rates> {
+            Ok(crate::pretrained::Rates {
+                episodes: v["episodes"].as_u64().context("episodes")? as usize,
+                success_rate: v["success_rate"].as_f64().context("success_rate")?,
+                collision_rate: v["collision_rate"].as_f64().context("collision_rate")?,
+                timeout_rate: v["timeout_rate"].as_f64().context("timeout_rate")?,
+            })
+        };
+        let shipped = crate::pretrained::Record {
+            experiment: e.experiment.name.clone(),
+            run: r.name.clone(),
+            label: r.label.clone().unwrap_or_else(|| r.name.clone()),
+            seed: *seed,
+            seeds: done.iter().map(|(s, _)| *s).collect(),
+            version: manifest.counters.version,
+            chosen_by: SHIP_RULE.into(),
+            validation: rates(&record["selection"]["validation"]).context("test.json: selection.validation")?,
+            test: rates(&record["summary"]).context("test.json: summary")?,
+        };
+        let to = args.to.join(&r.name);
+        std::fs::create_dir_all(&to).with_context(|| format!("cannot create {}", to.display()))?;
+        std::fs::copy(from.join(crowdnav_checkpoint::MODEL_FILE), to.join(crowdnav_checkpoint::MODEL_FILE))?;
+        write_json(&to.join(crowdnav_checkpoint::MANIFEST_FILE), &manifest)?;
+        write_json(&to.join("shipped.json"), &shipped)?;
+        println!(
+            "{}: seed {seed} of {:?} (v{}, validation success {:.3}, test {:.3}) -> {}",
+            r.name,
+            shipped.seeds,
+            shipped.version,
+            shipped.validation.success_rate,
+            shipped.test.success_rate,
+            to.display()
+        );
+    }
+    println!("rebuild crowdnav to compile them in (`crowdnav policies` lists what a build ships)");
+    Ok(())
 }
 
 fn run_all(args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {

@@ -8,7 +8,7 @@ mod eval;
 mod experiment;
 mod output;
 mod plot;
-mod policy_planner;
+mod pretrained;
 mod remote;
 mod render;
 mod router;
@@ -73,6 +73,11 @@ enum Command {
     Router(router::Args),
     /// Learning curves of a run directory as a PNG.
     Plot(plot::Args),
+    /// List the trained policies that ship with crowdnav: the model, the seed chosen on
+    /// validation, and the rows it scored.
+    ///
+    /// Example: crowdnav eval --planner policy --pretrained drl-uaw-pcg --split test
+    Policies(pretrained::Args),
     /// Evaluate each checkpoint of a run on the validation split (deterministic policy) and
     /// append the rates to RUN_DIR/validation.jsonl, which `crowdnav plot` draws.
     ///
@@ -128,11 +133,12 @@ fn main() {
         Command::Bench(c) => bench::run(c, data),
         Command::Data(c) => data::run(c, data),
         Command::Train(a) => train::train(a, data),
-        Command::Learner(a) => train::learner(a, data),
+        Command::Learner(a) => train::learner(a),
         Command::Actor(a) => train::actor(a, data),
-        Command::Replay(a) => train::replay(a, data),
+        Command::Replay(a) => train::replay(a),
         Command::Router(a) => router::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Policies(a) => pretrained::run(a),
         Command::Validate(a) => validate::run(a, data),
         Command::Experiment(c) => experiment::run(c, data),
         Command::Checkpoints(a) => remote::serve(a),

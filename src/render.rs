@@ -1191,6 +1191,7 @@ mod tests {
             dropout: Some(crowdnav_predictor::DropoutMode::On),
             config: None,
             checkpoint: None,
+            pretrained: None,
         };
         let cfg = pa.env_config().unwrap();
         let set = load_scenarios(Some(&data_dir()), &cfg).expect("the HBS dataset (set CROWDNAV_DATA_DIR)");
@@ -1235,6 +1236,7 @@ mod tests {
             dropout: Some(crowdnav_predictor::DropoutMode::Seeded),
             config: None,
             checkpoint: None,
+            pretrained: None,
         };
         let cfg = pa.env_config().unwrap();
         assert!(cfg.uncertainty_aware && cfg.features_per_pedestrian() == 42);

@@ -13,58 +13,11 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use crowdnav_actor::{LinkConfig, Transport};
 use crowdnav_env::{EnvConfig, PredictionMode, Split, TrajectoryPredictor};
-use crowdnav_policy::PolicyConfig;
+use crowdnav_policy::{InputFrame, Network, PolicyConfig, PolicySpec, PredictorRef};
+use crowdnav_predictor::{PredictorSpec, Pretrained};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, load_scenarios};
-
-/// Which widths the policy network has.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Network {
-    /// The authors' widths (about 2.5 M parameters).
-    Paper,
-    /// Narrower, for CPUs.
-    Fast,
-}
-
-impl Network {
-    pub fn name(self) -> &'static str {
-        match self {
-            Network::Paper => "paper",
-            Network::Fast => "fast",
-        }
-    }
-
-    pub fn config(self, spatial_width: usize) -> PolicyConfig {
-        match self {
-            Network::Paper => PolicyConfig::paper(spatial_width),
-            Network::Fast => PolicyConfig::fast(spatial_width),
-        }
-    }
-
-    pub fn parse(name: &str) -> anyhow::Result<Network> {
-        match name {
-            "paper" => Ok(Network::Paper),
-            "fast" => Ok(Network::Fast),
-            other => anyhow::bail!("network `{other}`: allowed values are paper, fast"),
-        }
-    }
-}
-
-/// The frame of the policy's inputs (see `PolicyConfig::goal_relative_robot` and `ego_frame`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RobotInput {
-    /// The authors' `[vx, vy, px, py, r, gx, gy, v_pref, θ]` in absolute world coordinates.
-    #[default]
-    World,
-    /// Ours: the goal relative to the AV, the heading as cos/sin, the goal distance.
-    GoalRelative,
-    /// Ours: the robot row and every pedestrian row in the AV's heading frame
-    /// (`PolicyConfig::ego_frame`).
-    Ego,
-}
 
 /// The `[run]` section: what one training run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -91,16 +44,27 @@ pub struct RunSettings {
     /// extensions). Learner and actors must agree: a mismatch shows as `unauthenticated`.
     pub integrity: crowdnav_proto::Integrity,
     /// The policy's input frame: `world` (the authors'), `goal-relative` or `ego` (ours).
-    pub robot_input: RobotInput,
+    pub robot_input: InputFrame,
 }
 
 impl RunSettings {
     /// The policy network of this run for `spatial_width` features per pedestrian.
     pub fn policy_config(&self, spatial_width: usize) -> PolicyConfig {
-        self.network
-            .config(spatial_width)
-            .with_goal_relative_robot(self.robot_input == RobotInput::GoalRelative)
-            .with_ego_frame(self.robot_input == RobotInput::Ego)
+        self.network.config(spatial_width).with_input_frame(self.robot_input)
+    }
+
+    /// The predictor of an `inferred` env (the paper's UAW-PCG unless `predictor` names one).
+    pub fn predictor_spec(&self) -> anyhow::Result<PredictorSpec> {
+        self.predictor.as_deref().map_or(Ok(PredictorSpec::Pretrained(Pretrained::UawPcg)), PredictorSpec::parse)
+    }
+
+    /// What this run's policy is, in `env` (resolved by [`resolve_predictor`]).
+    pub fn policy_spec(&self, env: &EnvConfig) -> anyhow::Result<PolicySpec> {
+        let predictor = match env.prediction {
+            PredictionMode::Inferred => Some(PredictorRef { name: self.predictor_spec()?.name(), dropout: self.predictor_dropout }),
+            PredictionMode::None | PredictionMode::Truth => None,
+        };
+        PolicySpec::new(self.policy_config(env.features_per_pedestrian()), env.clone(), predictor)
     }
 }
 
@@ -116,7 +80,7 @@ impl Default for RunSettings {
             predictor_dropout: crowdnav_predictor::DropoutMode::On,
             hmac_key_file: None,
             integrity: crowdnav_proto::Integrity::Sha256,
-            robot_input: RobotInput::World,
+            robot_input: InputFrame::World,
         }
     }
 }
@@ -163,16 +127,22 @@ fn install_stop_handler() -> Arc<AtomicBool> {
     flag
 }
 
-/// The predictor the env config asks for (None without inferred prediction).
-pub fn predictor_for(env: &mut EnvConfig, run: &RunSettings, data: Option<&Path>) -> anyhow::Result<Option<Arc<dyn TrajectoryPredictor>>> {
+/// Fixes what an `inferred` env's predictor implies (observation layout, reward) from the
+/// model's metadata, without loading it; None for the other modes.
+pub fn resolve_predictor(env: &mut EnvConfig, run: &RunSettings) -> anyhow::Result<Option<PredictorSpec>> {
     if env.prediction != PredictionMode::Inferred {
         return Ok(None);
     }
-    let name = run.predictor.as_deref().unwrap_or("uaw-pcg");
+    let spec = run.predictor_spec().context("config field `run.predictor`")?;
+    spec.configure(env)?;
+    Ok(Some(spec))
+}
+
+/// The run's predictor, loaded (None without inferred prediction): what actors step with.
+pub fn load_predictor(env: &mut EnvConfig, run: &RunSettings, data: Option<&Path>) -> anyhow::Result<Option<Arc<dyn TrajectoryPredictor>>> {
+    let Some(spec) = resolve_predictor(env, run)? else { return Ok(None) };
     let opts = crowdnav_predictor::PredictorOptions { dropout: run.predictor_dropout, seed: run.seed, ..Default::default() };
-    let p = crowdnav_predictor::load_trajectory_predictor(name, data, &opts)?;
-    env.uncertainty_aware = p.uncertainty_aware();
-    Ok(Some(p))
+    Ok(Some(spec.load(data, &opts).with_context(|| format!("predictor {spec}"))? as Arc<dyn TrajectoryPredictor>))
 }
 
 #[derive(clap::Args, Debug)]
@@ -265,7 +235,7 @@ struct Launch {
 
 fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Result<crowdnav_learner::RunSummary> {
     let Launch { run_dir, steps, resume, batch_envs, progress, stop } = launch;
-    let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
+    let spec = cfg.run.policy_spec(&cfg.env)?;
     crowdnav_learner::run::run(crowdnav_learner::LearnerRun {
         run: cfg.run.name.clone(),
         run_dir,
@@ -273,7 +243,7 @@ fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Resul
         total_env_steps: steps.unwrap_or(cfg.run.total_env_steps),
         batch_envs,
         ppo: cfg.ppo.clone(),
-        policy,
+        spec,
         network: cfg.run.network.name().into(),
         zenoh: cfg.zenoh.clone(),
         settings: cfg.learner.clone(),
@@ -286,9 +256,9 @@ fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Resul
     })
 }
 
-pub fn learner(args: LearnerArgs, data: Option<&Path>) -> anyhow::Result<()> {
+pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     let (mut cfg, text) = load(&args.config)?;
-    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    resolve_predictor(&mut cfg.env, &cfg.run)?;
     if let Some(l) = args.listen {
         cfg.zenoh.listen = vec![l];
     }
@@ -315,7 +285,7 @@ pub struct ReplayArgs {
     listen: Vec<String>,
 }
 
-pub fn replay(args: ReplayArgs, data: Option<&Path>) -> anyhow::Result<()> {
+pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let (mut cfg, _) = load(&args.config)?;
     if !args.connect.is_empty() {
         cfg.zenoh.connect = args.connect;
@@ -323,7 +293,7 @@ pub fn replay(args: ReplayArgs, data: Option<&Path>) -> anyhow::Result<()> {
     } else if !args.listen.is_empty() {
         cfg.zenoh.listen = args.listen;
     }
-    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    resolve_predictor(&mut cfg.env, &cfg.run)?;
     let stats = crowdnav_learner::replay_service::run(crowdnav_learner::replay_service::ReplayRun {
         run: cfg.run.name.clone(),
         steps: cfg.ppo.steps,
@@ -355,7 +325,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
             LinkConfig::Grpc { url, opts: crowdnav_rpc::ClientOptions { token, ca_pem: cfg.actor.grpc_ca.clone(), tls_domain: None } }
         }
     };
-    let predictor = predictor_for(&mut cfg.env, &cfg.run, data)?;
+    let predictor = load_predictor(&mut cfg.env, &cfg.run, data)?;
     let set = load_scenarios(data, &cfg.env)?;
     let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
     let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
@@ -412,7 +382,7 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("cannot create {}", run_dir.display()))?;
     // Fail fast on a bad predictor or dataset before starting processes; the predictor also
     // fixes the observation width (UAW-PCG: 42).
-    predictor_for(&mut cfg.env, &cfg.run, data)?;
+    load_predictor(&mut cfg.env, &cfg.run, data)?;
     load_scenarios(data, &cfg.env)?;
     // The resolved config is what the actors read and what every checkpoint records.
     let resolved = toml::to_string(&cfg)?;

@@ -168,6 +168,8 @@ fn every_command_has_help() {
         vec!["replay", "--help"],
         vec!["router", "--help"],
         vec!["bench", "ingest", "--help"],
+        vec!["policies", "--help"],
+        vec!["experiment", "ship", "--help"],
     ] {
         let out = crowdnav(&args);
         assert!(out.status.success(), "{args:?}");
@@ -178,11 +180,9 @@ fn every_command_has_help() {
 #[test]
 fn eval_goal_seek_with_the_inferred_uaw_pcg_predictor() {
     // Goal-seek ignores pedestrians: the trajectories (and so the Table III row) are those of the
-    // no-prediction env (spec §13: success 0.55); only the rewards see the predictor.
-    let s = ok_json(&[
-        "eval", "--planner", "goal-seek", "--prediction", "inferred", "--predictor", "uaw-pcg", "--dropout", "seeded", "--split", "test",
-        "--format", "json",
-    ]);
+    // no-prediction env (spec §13: success 0.55); only the rewards see the predictor. Naming a
+    // predictor is enough to have it used.
+    let s = ok_json(&["eval", "--planner", "goal-seek", "--predictor", "uaw-pcg", "--dropout", "seeded", "--split", "test", "--format", "json"]);
     assert_eq!(s["episodes"], 58);
     assert_eq!(format!("{:.2}", s["success_rate"].as_f64().unwrap()), "0.55");
     assert_eq!(s["prediction"], "inferred");
@@ -207,7 +207,10 @@ fn bad_predictor_choices_are_refused_clearly() {
         &["eval", "--planner", "goal-seek", "--prediction", "inferred", "--predictor", "nope"],
         "uaw-pcg, pcg-itsc2023 (alias pcg), crowdnav-uaw-pcg, crowdnav-pcg",
     );
-    fails_with(&["eval", "--planner", "goal-seek", "--predictor", "uaw-pcg"], "--prediction inferred");
+    fails_with(&["eval", "--planner", "goal-seek", "--prediction", "truth", "--predictor", "uaw-pcg"], "--prediction inferred");
+    fails_with(&["eval", "--planner", "policy", "--pretrained", "nope"], "no such policy; this build ships");
+    fails_with(&["eval", "--planner", "goal-seek", "--pretrained", "drl-uaw-pcg"], "not of `--planner goal-seek`");
+    fails_with(&["eval", "--planner", "policy"], "--pretrained NAME");
     fails_with(&["eval", "--planner", "human-driver", "--prediction", "inferred"], "drop --prediction");
     fails_with(&["eval", "--planner", "goal-seek", "--prediction", "inferred", "--dropout", "sometimes"], "invalid value 'sometimes'");
 }

@@ -15,7 +15,8 @@ use sha2::{Digest, Sha256};
 pub const MODEL_FILE: &str = "model.bpk";
 pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
 pub const MANIFEST_FILE: &str = "manifest.json";
-pub const FORMAT: u32 = 1;
+/// 2: the manifest carries the policy's spec (`policy`); 1 (still read): it did not.
+pub const FORMAT: u32 = 2;
 /// The directory of a run that holds its checkpoints.
 pub const DIR: &str = "checkpoints";
 /// The file in a checkpoints root naming the newest complete checkpoint.
@@ -37,8 +38,12 @@ pub struct Manifest {
     /// `paper` or `fast`, and the observation width D: what the model file needs to load.
     pub network: String,
     pub spatial_width: usize,
-    /// The full run configuration (TOML) the checkpoint was trained with.
+    /// The full run configuration (TOML) the checkpoint was trained with: provenance for people.
     pub config_toml: String,
+    /// What the model is (`crowdnav_policy::PolicySpec`, versioned on its own): all that loading
+    /// and running it needs. Absent in format 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<serde_json::Value>,
     /// sha256 (hex) of each file of the checkpoint.
     pub files: Vec<(String, String)>,
     pub created_unix_s: u64,
@@ -244,7 +249,7 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<(PathBuf, Manifest)> {
     let dir = resolve(path)?;
     let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).with_context(|| format!("cannot read {}/{MANIFEST_FILE}", dir.display()))?;
     let manifest: Manifest = serde_json::from_str(&text).with_context(|| format!("{}/{MANIFEST_FILE} is not a crowdnav manifest", dir.display()))?;
-    anyhow::ensure!(manifest.format == FORMAT, "{}: checkpoint format {} (this build reads {FORMAT})", dir.display(), manifest.format);
+    anyhow::ensure!((1..=FORMAT).contains(&manifest.format), "{}: checkpoint format {} (this build reads 1 to {FORMAT})", dir.display(), manifest.format);
     Ok((dir, manifest))
 }
 
@@ -267,9 +272,13 @@ pub fn load_model(path: &Path) -> anyhow::Result<(PathBuf, Manifest, Vec<u8>)> {
 /// One file of a checkpoint, checked against the sha256 its manifest records.
 fn verified(dir: &Path, manifest: &Manifest, name: &str) -> anyhow::Result<Vec<u8>> {
     let bytes = std::fs::read(dir.join(name)).with_context(|| format!("cannot read {}/{name}", dir.display()))?;
-    let want = manifest.files.iter().find(|(n, _)| n == name).map(|(_, h)| h.as_str());
-    anyhow::ensure!(want == Some(hex(&bytes).as_str()), "{}/{name}: sha256 does not match the manifest", dir.display());
+    anyhow::ensure!(matches(manifest, name, &bytes), "{}/{name}: sha256 does not match the manifest", dir.display());
     Ok(bytes)
+}
+
+/// Whether `bytes` are the manifest's file `name`: its sha256 is the recorded one.
+pub fn matches(manifest: &Manifest, name: &str, bytes: &[u8]) -> bool {
+    manifest.files.iter().any(|(n, h)| n == name && *h == hex(bytes))
 }
 
 #[cfg(test)]
@@ -283,6 +292,7 @@ mod tests {
             network: "fast".into(),
             spatial_width: 2,
             config_toml: "[run]\n".into(),
+            policy: None,
             files: vec![],
             created_unix_s: 0,
         }

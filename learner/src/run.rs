@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use burn::tensor::{Bytes, Device};
-use crowdnav_policy::PolicyConfig;
+use crowdnav_policy::{PolicyConfig, PolicySpec};
 use crowdnav_proto::EpisodeStats;
 use crowdnav_replay::{AdmissionConfig, ReplayStore};
 use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerTls, Services, StatusSnapshot, WeightsHub};
@@ -190,7 +190,9 @@ pub struct LearnerRun {
     /// Env sequences per update: actors × envs per actor.
     pub batch_envs: usize,
     pub ppo: PpoConfig,
-    pub policy: PolicyConfig,
+    /// What the trained policy is: its network and the env and predictor it learns in.
+    pub spec: PolicySpec,
+    /// The width preset's name, for listings.
     pub network: String,
     pub zenoh: ZenohConfig,
     pub settings: LearnerSettings,
@@ -250,31 +252,31 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     let (mut ppo, mut counters) = if r.resume {
         let c = checkpoint::load(&r.run_dir).with_context(|| format!("--resume: no usable checkpoint in {}", r.run_dir.display()))?;
         anyhow::ensure!(
-            c.manifest.network == r.network && c.manifest.spatial_width == r.policy.spatial_width,
+            c.manifest.network == r.network && c.manifest.spatial_width == r.spec.network.spatial_width,
             "--resume: checkpoint {} is a `{}` network of width {}, the config asks for `{}` of width {}",
             c.dir.display(),
             c.manifest.network,
             c.manifest.spatial_width,
             r.network,
-            r.policy.spatial_width
+            r.spec.network.spatial_width
         );
-        let model = crowdnav_policy::from_bytes(&r.policy, &c.model, &device)?;
-        let mut ppo = Ppo::with_model(r.ppo.clone(), r.policy.clone(), model, r.seed.wrapping_add(c.manifest.counters.version), device.clone());
+        let model = crowdnav_policy::from_bytes(&r.spec.network, &c.model, &device)?;
+        let mut ppo = Ppo::with_model(r.ppo.clone(), r.spec.network.clone(), model, r.seed.wrapping_add(c.manifest.counters.version), device.clone());
         ppo.optim = ppo.optim.from_bytes(Bytes::from_bytes_vec(c.optimizer.clone())).map_err(|e| anyhow::anyhow!("optimizer state in {}: {e}", c.dir.display()))?;
         tracing::info!("resuming from {} (version {}, {} env steps)", c.dir.display(), c.manifest.counters.version, c.manifest.counters.env_steps);
         (ppo, c.manifest.counters)
     } else {
-        (Ppo::new(r.ppo.clone(), r.policy.clone(), r.seed, device.clone()), Counters::default())
+        (Ppo::new(r.ppo.clone(), r.spec.network.clone(), r.seed, device.clone()), Counters::default())
     };
 
-    let d = r.policy.spatial_width;
+    let d = r.spec.network.spatial_width;
     // This learner is the run's only checkpoint writer: what a killed predecessor left half
     // written goes.
     let removed = checkpoint::remove_partial(&checkpoint::root_of(&r.run_dir))?;
     if removed > 0 {
         tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
     }
-    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.policy, r.chunk_key.clone()));
+    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, r.chunk_key.clone()));
     store.set_version(counters.version);
 
     let (session, broadcaster, subscriber) = rt.block_on(async {
@@ -328,6 +330,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     let start = Instant::now();
     let start_steps = counters.env_steps;
     let mut updates_this_run = 0u64;
+    let spec_json = serde_json::to_value(&r.spec)?;
     let write_checkpoint = |ppo: &Ppo, counters: Counters| -> anyhow::Result<PathBuf> {
         let model = crowdnav_policy::to_bytes(&ppo.model)?;
         let optim = ppo.optim.into_bytes().map_err(|e| anyhow::anyhow!("optimizer state: {e}"))?.to_vec();
@@ -337,6 +340,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             network: r.network.clone(),
             spatial_width: d,
             config_toml: r.config_toml.clone(),
+            policy: Some(spec_json.clone()),
             files: vec![],
             created_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |t| t.as_secs()),
         };

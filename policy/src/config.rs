@@ -4,7 +4,7 @@
 use burn::prelude::*;
 
 /// Widths of `selfAttn_merge_SRNN`. Field names follow the layer list of spec §4.1.
-#[derive(Config, Debug)]
+#[derive(Config, Debug, PartialEq)]
 pub struct PolicyConfig {
     /// D: features per pedestrian row (2 No_pred, 14 PCG/GT, 42 UAW-PCG).
     pub spatial_width: usize,
@@ -48,19 +48,41 @@ pub struct PolicyConfig {
     /// Initial log σ of the free log-std (the authors': 0, σ = 1). Only the fresh init reads it.
     #[config(default = 0.0)]
     pub log_std_init: f32,
-    /// Ours (off = the authors'): R1 reads `[vx, vy, gx−px, gy−py, r, cos θ, sin θ, v_pref,
-    /// |g−p|/10]` instead of `[vx, vy, px, py, r, gx, gy, v_pref, θ]`. Absolute HBS coordinates
-    /// (x ∈ [15, 95]) and a raw θ ∈ [0, 2π) make the direction to the goal a non-linear function
-    /// the network must learn first; world axes are kept, as the pedestrian rows use them.
-    #[config(default = false)]
-    pub goal_relative_robot: bool,
-    /// Ours (off = the authors'): every input in the AV's heading frame. R1 reads `[v_fwd, v_lat,
-    /// g_fwd, g_lat, r, cos β, sin β, v_pref, |g−p|/10]` (β the bearing of the goal) and each visible
-    /// pedestrian row is rotated by −θ (offsets x ↦ Mx, covariances Σ ↦ MΣMᵀ). In world axes "a
-    /// pedestrian ahead" is a different input for every heading; here it is one, so the policy
-    /// need not learn the rotation before it can learn to yield. Overrides `goal_relative_robot`.
-    #[config(default = false)]
-    pub ego_frame: bool,
+    /// The frame of the network's inputs: the authors' world frame, or one of ours.
+    #[config(default = "InputFrame::World")]
+    pub input_frame: InputFrame,
+}
+
+/// The frame the policy reads its inputs in (the `[run] robot_input` of a training config).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputFrame {
+    /// The authors': R1 reads `[vx, vy, px, py, r, gx, gy, v_pref, θ]` in world coordinates.
+    #[default]
+    World,
+    /// Ours: R1 reads `[vx, vy, gx−px, gy−py, r, cos θ, sin θ, v_pref, |g−p|/10]`. Absolute HBS
+    /// coordinates (x ∈ [15, 95]) and a raw θ ∈ [0, 2π) make the direction to the goal a
+    /// non-linear function the network must learn first; world axes are kept, as the pedestrian
+    /// rows use them.
+    GoalRelative,
+    /// Ours: every input in the AV's heading frame. R1 reads `[v_fwd, v_lat, g_fwd, g_lat, r,
+    /// cos β, sin β, v_pref, |g−p|/10]` (β the bearing of the goal) and each visible pedestrian
+    /// row is rotated by −θ (offsets x ↦ Mx, covariances Σ ↦ MΣMᵀ). In world axes "a pedestrian
+    /// ahead" is a different input for every heading; here it is one, so the policy need not
+    /// learn the rotation before it can learn to yield.
+    Ego,
+}
+
+impl InputFrame {
+    pub const ALL: [InputFrame; 3] = [InputFrame::World, InputFrame::GoalRelative, InputFrame::Ego];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            InputFrame::World => "world",
+            InputFrame::GoalRelative => "goal-relative",
+            InputFrame::Ego => "ego",
+        }
+    }
 }
 
 /// Parameters of the dead `human_node_final_linear` (256 → 2) that the PyTorch state dict holds but

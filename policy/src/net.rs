@@ -16,7 +16,7 @@ use burn::prelude::*;
 use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::config::PolicyConfig;
+use crate::config::{InputFrame, PolicyConfig};
 use crate::init::{InitRng, LinearInit, linear, orthogonal, param1, param2, uniform};
 use crate::obs::{ObsBatch, PAD};
 
@@ -126,14 +126,12 @@ pub struct PolicyNet {
     /// tensor size, so packed batches give the same numbers.
     pub rh_score_scale: f32,
     pub hidden: usize,
-    /// See [`PolicyConfig::goal_relative_robot`].
-    pub goal_relative_robot: bool,
-    /// See [`PolicyConfig::ego_frame`].
-    pub ego_frame: bool,
+    #[module(skip)]
+    pub input_frame: InputFrame,
 }
 
 /// `[vx, vy, px, py, r, gx, gy, v_pref, θ]` rows → `[vx, vy, gx−px, gy−py, r, cos θ, sin θ,
-/// v_pref, |g−p|/10]` (see [`PolicyConfig::goal_relative_robot`]).
+/// v_pref, |g−p|/10]` (see [`InputFrame::GoalRelative`]).
 pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
     robot
         .chunks_exact(9)
@@ -145,7 +143,7 @@ pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-/// The batch in each AV's heading frame (see [`PolicyConfig::ego_frame`]): robot rows become
+/// The batch in each AV's heading frame (see [`InputFrame::Ego`]): robot rows become
 /// `[v_fwd, v_lat, g_fwd, g_lat, r, cos β, sin β, v_pref, |g−p|/10]`; pedestrian rows are rotated
 /// by −θ, padding rows (first entry [`PAD`]) are left as they are. The spatial width says what a
 /// row holds (spec §2.2): 2 / 14 are offsets only; 42 is an offset, a 2×2 dummy, 6 offsets and 6
@@ -292,8 +290,7 @@ impl PolicyConfig {
             fc_mean,
             log_std: param1(vec![self.log_std_init; self.action_dim], device),
             rh_score_scale: self.rh_score_scale(),
-            goal_relative_robot: self.goal_relative_robot,
-            ego_frame: self.ego_frame,
+            input_frame: self.input_frame,
             hidden: self.hidden,
         }
     }
@@ -407,14 +404,14 @@ impl PolicyNet {
     /// GRU input `[rows, 2·gru_embed]` = cat(ReLU(G1(r)), ReLU(G2(c))) (spec §4.2 items 1–6).
     fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool) -> Tensor<2> {
         let ego;
-        let obs = if self.ego_frame {
+        let obs = if self.input_frame == InputFrame::Ego {
             ego = ego_frame(obs);
             &ego
         } else {
             obs
         };
         let b = obs.batch;
-        let robot = if self.goal_relative_robot && !self.ego_frame { goal_relative(&obs.robot) } else { obs.robot.clone() };
+        let robot = if self.input_frame == InputFrame::GoalRelative { goal_relative(&obs.robot) } else { obs.robot.clone() };
         let r = relu(self.robot_linear.forward(tensor2(robot, [b, 9], device)));
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);

@@ -399,9 +399,9 @@ fn goal_relative_robot_input_sees_only_the_goal_offset() {
     };
     let hidden = vec![0.0; 128];
     for (relative, invariant) in [(true, true), (false, false)] {
-        let net = PolicyConfig::fast(2).with_goal_relative_robot(relative).init(5, &dev());
+        let net = PolicyConfig::fast(2).with_input_frame(if relative { InputFrame::GoalRelative } else { InputFrame::World }).init(5, &dev());
         let (a, b) = (net.act(&obs(0.0), &hidden, &[1.0], &dev()), net.act(&obs(25.0), &hidden, &[1.0], &dev()));
-        assert_eq!(a.mean == b.mean && a.value == b.value, invariant, "goal_relative_robot = {relative}");
+        assert_eq!(a.mean == b.mean && a.value == b.value, invariant, "goal-relative input = {relative}");
     }
 }
 
@@ -468,11 +468,11 @@ fn ego_frame_network_is_invariant_to_rotating_the_world() {
         a.mean.iter().chain(&a.value).zip(b.mean.iter().chain(&b.value)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
     };
     for (ego, invariant) in [(true, true), (false, false)] {
-        let net = PolicyConfig::fast(42).with_ego_frame(ego).init(5, &dev());
+        let net = PolicyConfig::fast(42).with_input_frame(if ego { InputFrame::Ego } else { InputFrame::World }).init(5, &dev());
         let base = net.act(&scene(0.0), &hidden, &[1.0], &dev());
         for phi in [0.7f32, 2.5, -1.9] {
             let d = diff(&base, &net.act(&scene(phi), &hidden, &[1.0], &dev()));
-            assert_eq!(d < 1e-4, invariant, "ego_frame = {ego}, φ = {phi}: max output change {d}");
+            assert_eq!(d < 1e-4, invariant, "ego input = {ego}, φ = {phi}: max output change {d}");
         }
     }
 }

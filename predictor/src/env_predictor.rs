@@ -18,7 +18,8 @@ use crate::data::{OBS, STEPS};
 use crate::fast::FastNet;
 use crate::grid::Inside;
 use crate::rollout::{Dropout, DropoutMode, Engine, Group, PedPrediction, splitmix};
-use crate::weights::{Params, Pretrained};
+use crate::spec::PredictorSpec;
+use crate::weights::Params;
 
 /// How to build a predictor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -210,35 +211,9 @@ pub fn forecast(ped: usize, p: &PedPrediction) -> PedestrianForecast {
 }
 
 /// A predictor from a model name (`uaw-pcg`, `pcg-itsc2023`, `crowdnav-uaw-pcg`, `crowdnav-pcg`)
-/// or a path to a PyTorch-named safetensors weight file. `data_dir` is the dataset directory
-/// (its `predictor_weights/` holds the authors' files); `None` uses the usual lookup
-/// (`CROWDNAV_DATA_DIR`, then the user cache).
+/// or a path to a PyTorch-named safetensors weight file (see [`PredictorSpec`]).
 pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &PredictorOptions) -> anyhow::Result<Arc<PcgPredictor>> {
-    let (label, params, uaw) = match Pretrained::parse(name_or_path) {
-        Some(p) => {
-            let dir = match p {
-                Pretrained::UawPcg | Pretrained::PcgItsc2023 => {
-                    crowdnav_env::data_dir::locate(data_dir).map_err(anyhow::Error::msg)?
-                }
-                _ => std::path::PathBuf::new(),
-            };
-            (p.name().to_string(), p.load(&dir)?, Some(p.uncertainty_aware()))
-        }
-        None => {
-            let path = std::path::PathBuf::from(name_or_path);
-            if !path.is_file() {
-                anyhow::bail!(
-                    "`{name_or_path}` is neither a model name (uaw-pcg, pcg-itsc2023, crowdnav-uaw-pcg, crowdnav-pcg) nor a weights file"
-                );
-            }
-            let label = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            (label, Params::load(&path)?, crate::weights::metadata_flag(&path, "uncertainty_aware"))
-        }
-    };
-    let uaw = opts.uncertainty_aware.or(uaw).ok_or_else(|| {
-        anyhow::anyhow!("{name_or_path}: cannot tell whether the model is uncertainty-aware; say so explicitly")
-    })?;
-    Ok(Arc::new(PcgPredictor::new(label, &params, uaw, opts)))
+    PredictorSpec::parse(name_or_path)?.load(data_dir, opts)
 }
 
 /// [`load_predictor`] as the simulator's trait object.

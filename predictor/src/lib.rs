@@ -22,9 +22,11 @@ pub mod metrics;
 pub mod model;
 pub mod plot;
 pub mod rollout;
+pub mod spec;
 pub mod train;
 pub mod weights;
 
 pub use env_predictor::{PcgPredictor, PredictorOptions, load_predictor, load_trajectory_predictor};
 pub use rollout::{Dropout, DropoutMode};
+pub use spec::PredictorSpec;
 pub use weights::{Params, Pretrained};

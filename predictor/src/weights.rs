@@ -155,6 +155,13 @@ pub enum Pretrained {
 }
 
 impl Pretrained {
+    pub const ALL: [Pretrained; 4] = [Pretrained::UawPcg, Pretrained::PcgItsc2023, Pretrained::CrowdnavUawPcg, Pretrained::CrowdnavPcg];
+
+    /// The names [`Pretrained::parse`] knows, for messages and help texts.
+    pub fn names() -> String {
+        Pretrained::ALL.map(|p| if p == Pretrained::PcgItsc2023 { format!("{} (alias pcg)", p.name()) } else { p.name().to_string() }).join(", ")
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Pretrained::UawPcg => "uaw-pcg",
@@ -168,7 +175,7 @@ impl Pretrained {
     /// paper's NLL-only PCG e196 is not shipped).
     pub fn parse(name: &str) -> Option<Pretrained> {
         let name = if name == "pcg" { "pcg-itsc2023" } else { name };
-        [Pretrained::UawPcg, Pretrained::PcgItsc2023, Pretrained::CrowdnavUawPcg, Pretrained::CrowdnavPcg].into_iter().find(|p| p.name() == name)
+        Pretrained::ALL.into_iter().find(|p| p.name() == name)
     }
 
     /// Whether the model was trained with the Mahalanobis term (its covariances are meaningful).
@@ -217,8 +224,17 @@ pub fn own_weights_dir() -> PathBuf {
 
 /// A `"true"`/`"false"` entry of a weight file's safetensors metadata.
 pub fn metadata_flag(path: &Path, key: &str) -> Option<bool> {
-    let bytes = std::fs::read(path).ok()?;
-    st_metadata(&bytes, key).map(|v| v == "true")
+    use std::io::Read;
+    // Only the header: the 8-byte little-endian length, then that much JSON (the tensors after
+    // it are never read).
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).ok()?;
+    let len = usize::try_from(u64::from_le_bytes(len)).ok().filter(|&n| n <= 100 << 20)?;
+    let mut header = vec![0u8; len];
+    f.read_exact(&mut header).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(&header).ok()?;
+    header.get("__metadata__")?.get(key)?.as_str().map(|v| v == "true")
 }
 
 /// One entry of a safetensors file's metadata.

@@ -30,6 +30,7 @@ fn manifest(version: u64) -> Manifest {
         network: "fast".into(),
         spatial_width: 2,
         config_toml: "[run]\n".into(),
+        policy: None,
         files: vec![],
         created_unix_s: 1_700_000_000 + version,
     }
