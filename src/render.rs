@@ -30,8 +30,12 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
     /// PNG only: the step to draw, 0 being the reset state [default: the episode's last step].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", conflicts_with = "strip")]
     step: Option<usize>,
+    /// PNG only: a strip of K frames side by side, evenly spaced from the reset to the last step
+    /// (the paper's qualitative figures).
+    #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(2..=12))]
+    strip: Option<u32>,
     /// GIF only: frames per second (the data is 2 Hz, so 4 plays at twice real time).
     #[arg(long, default_value_t = 4.0, value_name = "FPS")]
     fps: f64,
@@ -44,8 +48,8 @@ pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
     args.planner.fetch_remote_checkpoint()?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("scenario_{}.png", args.scenario)));
     let kind = OutKind::of(&out)?;
-    if kind == OutKind::Gif && args.step.is_some() {
-        bail!("--step picks the step of a .png snapshot; a .gif shows every step");
+    if kind == OutKind::Gif && (args.step.is_some() || args.strip.is_some()) {
+        bail!("--step and --strip draw a .png; a .gif shows every step");
     }
     if kind == OutKind::Gif && !(args.fps > 0.0 && args.fps <= 50.0) {
         bail!("--fps {}: must lie in (0, 50]", args.fps);
@@ -73,6 +77,19 @@ pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
     tracing::debug!("episode of {} steps in {:.0} ms", episode.last_step(), t0.elapsed().as_secs_f64() * 1e3);
     let layout = Layout::new(&episode, args.size);
     match kind {
+        OutKind::Png if args.strip.is_some() => {
+            let k = args.strip.expect("matched") as usize;
+            let last = episode.last_step();
+            let steps: Vec<usize> = (0..k).map(|i| (i * last + (k - 1) / 2) / (k - 1)).collect();
+            let mut strip = Pixmap::new(layout.width * k as u32, layout.height).context("strip too large")?;
+            for (i, &step) in steps.iter().enumerate() {
+                let frame = render(&episode, &layout, step);
+                strip.draw_pixmap((i as u32 * layout.width) as i32, 0, frame.as_ref(), &tiny_skia::PixmapPaint::default(), Transform::identity(), None);
+            }
+            let png = strip.encode_png().context("PNG encoding failed")?;
+            write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
+            println!("wrote {} (steps {steps:?} of {last}, {}×{} px, {})", out.display(), strip.width(), strip.height(), episode.outcome);
+        }
         OutKind::Png => {
             let step = args.step.unwrap_or(episode.last_step());
             if step > episode.last_step() {

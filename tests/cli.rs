@@ -243,3 +243,38 @@ fn shared_memory_is_off_where_memory_locking_is_limited_and_weights_still_arrive
     assert_eq!(err.matches("zenoh shared memory off").count(), 1, "said once:\n{err}");
     assert!(err.contains("CAP_IPC_LOCK"), "{err}");
 }
+
+/// Width and height from a PNG's IHDR.
+fn png_size(path: &std::path::Path) -> (u32, u32) {
+    let b = std::fs::read(path).unwrap();
+    assert_eq!(&b[1..4], b"PNG", "{}", path.display());
+    (u32::from_be_bytes(b[16..20].try_into().unwrap()), u32::from_be_bytes(b[20..24].try_into().unwrap()))
+}
+
+#[test]
+fn render_draws_a_shipped_policy_as_a_frame_strip() {
+    let dir = temp_dir("strip");
+    let (one, strip) = (dir.join("one.png"), dir.join("strip.png"));
+    let base = ["render", "--scenario", "295", "--planner", "policy", "--pretrained", "drl-uaw-pcg-ours", "--size", "200", "--out"];
+    let ok = |extra: &[&str]| {
+        let out = crowdnav(&[&base[..], extra].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    ok(&[one.to_str().unwrap()]);
+    let said = ok(&[strip.to_str().unwrap(), "--strip", "4"]);
+    let ((w, h), (sw, sh)) = (png_size(&one), png_size(&strip));
+    assert_eq!((sw, sh), (4 * w, h), "{said}");
+    assert!(said.contains("steps [0, "), "{said}");
+    fails_with(&[&base[..], &[dir.join("s.gif").to_str().unwrap(), "--strip", "4"]].concat(), "--strip draw a .png");
+}
+
+#[test]
+fn policies_lists_every_shipped_policy_with_its_provenance() {
+    let v = ok_json(&["policies", "--format", "json"]);
+    let p = &v["drl-uaw-pcg-ours"];
+    assert_eq!(p["experiment"], "table3");
+    assert!(p["seeds"].as_array().unwrap().contains(&p["seed"]), "{p}");
+    assert_eq!(p["validation"]["episodes"], 48);
+    assert_eq!(p["test"]["episodes"], 58);
+}
