@@ -93,14 +93,25 @@ fn chunk_key(run: &RunSettings) -> anyhow::Result<Option<crowdnav_proto::ChunkKe
 
 fn shared_secret(run: &RunSettings) -> anyhow::Result<Option<Vec<u8>>> {
     if let Some(k) = std::env::var_os("CROWDNAV_HMAC_KEY") {
-        return Ok(Some(k.into_encoded_bytes()));
+        // Set but short (an empty `CROWDNAV_HMAC_KEY=` included) is a mistake, never "no key".
+        let key = k.into_encoded_bytes();
+        anyhow::ensure!(key.len() >= MIN_KEY_BYTES, "CROWDNAV_HMAC_KEY holds {} bytes; use at least {MIN_KEY_BYTES} (or unset it)", key.len());
+        return Ok(Some(key));
     }
     let Some(path) = &run.hmac_key_file else { return Ok(None) };
     let key = std::fs::read(path).with_context(|| format!("config field `run.hmac_key_file`: cannot read {}", path.display()))?;
     let key = key.trim_ascii().to_vec();
-    anyhow::ensure!(key.len() >= 16, "config field `run.hmac_key_file`: {} holds {} bytes; use at least 16", path.display(), key.len());
+    anyhow::ensure!(
+        key.len() >= MIN_KEY_BYTES,
+        "config field `run.hmac_key_file`: {} holds {} bytes; use at least {MIN_KEY_BYTES}",
+        path.display(),
+        key.len()
+    );
     Ok(Some(key))
 }
+
+/// The shortest shared key accepted, from either source.
+const MIN_KEY_BYTES: usize = 16;
 
 /// SIGINT / SIGTERM set this; the learner finishes its update, checkpoints and stops the actors.
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -209,6 +220,32 @@ fn load(path: &Path) -> anyhow::Result<(Config, String)> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
     let cfg = Config::load(Some(path))?;
     Ok((cfg, text))
+}
+
+/// Makes the child get SIGTERM when this process dies, however it dies (SIGKILL included), so
+/// that no actor lives on as an orphan redialling a dead learner. Linux only (`PR_SET_PDEATHSIG`;
+/// the main thread spawns the actors and lives as long as the process).
+fn die_with_parent(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: getpid before the fork; prctl and getppid are async-signal-safe.
+        let parent = unsafe { libc::getpid() };
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The parent may have died before the prctl: then no signal would ever come.
+                if libc::getppid() != parent {
+                    return Err(std::io::Error::other("the parent exited while the actor was starting"));
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
 }
 
 /// Picks a free loopback port for a `tcp/127.0.0.1:0` listen endpoint.
@@ -380,8 +417,9 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     resolve_listen(&mut cfg.zenoh.listen)?;
     let run_dir = args.run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&cfg.run.name));
     std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    // Fail fast on a bad predictor or dataset before starting processes; the predictor also
-    // fixes the observation width (UAW-PCG: 42).
+    // Fail fast on a bad key, predictor or dataset before starting processes; the predictor
+    // also fixes the observation width (UAW-PCG: 42).
+    chunk_key(&cfg.run)?;
     load_predictor(&mut cfg.env, &cfg.run, data)?;
     load_scenarios(data, &cfg.env)?;
     // The resolved config is what the actors read and what every checkpoint records.
@@ -411,6 +449,7 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
             cmd.args(["--connect", &connect]);
         }
         cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+        die_with_parent(&mut cmd);
         let child = cmd.spawn().with_context(|| format!("cannot start {id}"))?;
         tracing::info!("started {id} (pid {})", child.id());
         children.push((id, child));

@@ -278,3 +278,19 @@ fn policies_lists_every_shipped_policy_with_its_provenance() {
     assert_eq!(p["validation"]["episodes"], 48);
     assert_eq!(p["test"]["episodes"], 58);
 }
+
+#[test]
+fn a_short_or_empty_shared_key_is_refused_before_anything_starts() {
+    for key in ["", "0123456789"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+            .args(["train", "--config", "deploy/local.toml", "--steps", "1", "--run-dir"])
+            .arg(temp_dir("short-key").join("run"))
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .env("CROWDNAV_DATA_DIR", data_dir())
+            .env("CROWDNAV_HMAC_KEY", key)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(&format!("CROWDNAV_HMAC_KEY holds {} bytes", key.len())), "{err}");
+    }
+}

@@ -143,3 +143,30 @@ fn a_learner_killed_while_writing_a_checkpoint_leaves_the_previous_one() {
     assert!(resumed >= 2);
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// The pids `crowdnav train` logged for its actors ("started actor-0 (pid N)").
+fn actor_pids(log: &str) -> Vec<i32> {
+    log.lines().filter_map(|l| l.split("(pid ").nth(1)?.split(')').next()?.parse().ok()).collect()
+}
+
+fn alive(pid: i32) -> bool {
+    // Signal 0 checks existence; a zombie (exited, not yet reaped by init) counts as gone.
+    let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|r| r.trim_start().starts_with('Z')));
+    let exists = unsafe { libc::kill(pid, 0) } == 0;
+    exists && !zombie
+}
+
+#[test]
+fn actors_die_with_a_killed_train_process_instead_of_living_on_as_orphans() {
+    let dir = temp_dir("orphans");
+    let cfg = config(&dir, "orphans", 2, "checkpoint_every = 100");
+    let run = dir.join("run");
+    let mut train = Proc::start(&["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--quiet"], dir.join("train.log"));
+    wait_until(LIMIT, "one update", || last_version(&run) >= 1, || logs(&[&train]));
+    let pids = actor_pids(&train.log_text());
+    assert_eq!(pids.len(), 2, "{}", train.log_text());
+    assert!(pids.iter().all(|&p| alive(p)));
+    train.kill();
+    wait_until(Duration::from_secs(20), "both actors to exit", || pids.iter().all(|&p| !alive(p)), || logs(&[&train]));
+    std::fs::remove_dir_all(dir).ok();
+}

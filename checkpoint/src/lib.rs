@@ -261,6 +261,28 @@ pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
     Ok(Checkpoint { dir, manifest, model, optimizer })
 }
 
+/// [`load`] of a run's `latest`, or, when that one is damaged (a file missing or not matching
+/// its hash), of the newest older checkpoint that is intact; the warning names both. What
+/// `--resume` uses: one bad disk block must not cost the whole run.
+pub fn load_newest_intact(run_dir: &Path) -> anyhow::Result<Checkpoint> {
+    let first = match load(run_dir) {
+        Ok(c) => return Ok(c),
+        Err(e) => e,
+    };
+    let root = root_of(run_dir);
+    let named = latest_version(&root);
+    for (dir, m) in list(&root)?.into_iter().rev().filter(|(_, m)| Some(m.counters.version) != named) {
+        match load(&dir) {
+            Ok(c) => {
+                tracing::warn!("the latest checkpoint is unusable ({first:#}); using {} (version {}) instead", dir.display(), m.counters.version);
+                return Ok(c);
+            }
+            Err(e) => tracing::warn!("{} is unusable too: {e:#}", dir.display()),
+        }
+    }
+    Err(first.context(format!("no intact checkpoint under {}", root.display())))
+}
+
 /// Loads and verifies the model of a checkpoint only: what evaluation needs, and all that a
 /// shipped policy (a manifest and `model.bpk`, no optimizer state) holds.
 pub fn load_model(path: &Path) -> anyhow::Result<(PathBuf, Manifest, Vec<u8>)> {
@@ -346,6 +368,23 @@ mod tests {
         assert_eq!(load(&run).unwrap().manifest.counters.version, 2);
         assert!(load(&run.join("nothing")).is_err());
         std::fs::remove_dir_all(run).ok();
+    }
+
+    #[test]
+    fn resuming_falls_back_from_a_damaged_latest_to_the_newest_intact_checkpoint() {
+        let run = temp("fallback");
+        write(&run, manifest(2), b"m2", b"o2").unwrap();
+        let v4 = write(&run, manifest(4), b"m4", b"o4").unwrap();
+        let v6 = write(&run, manifest(6), b"m6", b"o6").unwrap();
+        assert_eq!(load_newest_intact(&run).unwrap().manifest.counters.version, 6);
+        std::fs::write(v6.join(OPTIMIZER_FILE), b"bit rot").unwrap();
+        assert!(load(&run).is_err());
+        std::fs::remove_file(v4.join(MODEL_FILE)).unwrap();
+        let c = load_newest_intact(&run).unwrap();
+        assert_eq!((c.manifest.counters.version, c.model.as_slice()), (2, &b"m2"[..]));
+        std::fs::write(root_of(&run).join("00000002").join(MODEL_FILE), b"x").unwrap();
+        let err = format!("{:#}", load_newest_intact(&run).unwrap_err());
+        assert!(err.contains("no intact checkpoint") && err.contains("sha256"), "{err}");
     }
 
     #[test]

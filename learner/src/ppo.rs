@@ -260,6 +260,9 @@ pub struct UpdateStats {
     /// of decoupled weights truncated at `behaviour_weight_max` — the size of the correction.
     pub behaviour_log_ratio_abs: f64,
     pub behaviour_truncated_fraction: f64,
+    /// Minibatches whose loss or gradient norm was not finite: their step was skipped, so
+    /// neither the weights nor Adam's moments saw them (the losses above average the others).
+    pub skipped_minibatches: usize,
 }
 
 /// One env sequence of a batch, with what its loss needs.
@@ -375,7 +378,10 @@ impl Ppo {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per_mb) {
                 let group: Vec<&Sequence> = mb.iter().map(|&i| &seqs[i]).collect();
-                let s = self.minibatch_step(&group, lr);
+                let Some(s) = self.minibatch_step(&group, lr) else {
+                    stats.skipped_minibatches += 1;
+                    continue;
+                };
                 stats.policy_loss += s.policy_loss;
                 stats.value_loss += s.value_loss;
                 stats.entropy += s.entropy;
@@ -430,8 +436,10 @@ impl Ppo {
     }
 
     /// One gradient step on G whole sequences: re-run the network over T steps from the stored
-    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8).
-    fn minibatch_step(&mut self, group: &[&Sequence], lr: f64) -> UpdateStats {
+    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8). None, and no step,
+    /// when the loss or the gradient norm is not finite: finite but extreme inputs (a reward of
+    /// 3e38 passes every finiteness check) must not turn the weights into NaN.
+    fn minibatch_step(&mut self, group: &[&Sequence], lr: f64) -> Option<UpdateStats> {
         let cfg = &self.cfg;
         let (t_len, g) = (cfg.steps, group.len());
         let d = self.policy_cfg.spatial_width;
@@ -476,16 +484,20 @@ impl Ppo {
         let entropy = crowdnav_policy::entropy(self.model.log_std());
         let loss = value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef);
 
+        let scalar = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
+        let total = scalar(loss.clone());
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
         let grad_norm = global_grad_norm_clip(&self.model, &mut grads, cfg.max_grad_norm);
+        if !(total.is_finite() && grad_norm.is_finite()) {
+            return None;
+        }
         self.model = self.optim.step(lr, self.model.clone(), grads);
 
-        let scalar = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
         let ratios = ratio.into_data().try_into_vec::<f32>().expect("f32");
         let new_logp = logp.into_data().try_into_vec::<f32>().expect("f32");
         let clip_fraction = ratios.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count() as f64 / rows as f64;
         let approx_kl = old_logp.iter().zip(&new_logp).map(|(o, n)| (o - n) as f64).sum::<f64>() / rows as f64;
-        UpdateStats {
+        Some(UpdateStats {
             policy_loss: scalar(policy_loss),
             value_loss: scalar(value_loss),
             entropy: scalar(entropy),
@@ -495,7 +507,7 @@ impl Ppo {
             lr,
             samples: rows,
             ..Default::default()
-        }
+        })
     }
 }
 
@@ -766,6 +778,25 @@ mod tests {
         let mut unscaled = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
         assert_ne!(unscaled.update(&batch, 5).value_loss, a.value_loss);
         assert!(PpoConfig { reward_scale: 0.0, ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn a_finite_but_extreme_reward_skips_the_step_and_leaves_the_weights_as_they_were() {
+        let pc = PolicyConfig::fast(14);
+        let dev = Device::flex().autodiff();
+        let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 3, dev);
+        let mut r = collected(&ppo.model.valid(), &pc, 0, 1);
+        r.rewards[5] = 3e38; // finite, as admission sees it; its square is not
+        let stats = ppo.update(&[r.clone()], 0);
+        // Every epoch has the extreme sequence in one minibatch: that step, and only it, goes.
+        assert_eq!(stats.skipped_minibatches, ppo.cfg.epochs, "{stats:?}");
+        assert!(outputs(&ppo, &r).iter().all(|x| x.is_finite()), "non-finite weights");
+        assert!(stats.value_loss.is_finite(), "{stats:?}");
+        // The next, sane batch trains as usual.
+        r.rewards[5] = 0.5;
+        let stats = ppo.update(&[r], 1);
+        assert_eq!(stats.skipped_minibatches, 0);
+        assert!(stats.value_loss.is_finite() && stats.grad_norm > 0.0, "{stats:?}");
     }
 
     #[test]

@@ -250,7 +250,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
 
     // Model, optimizer and counters: fresh, or from the latest checkpoint.
     let (mut ppo, mut counters) = if r.resume {
-        let c = checkpoint::load(&r.run_dir).with_context(|| format!("--resume: no usable checkpoint in {}", r.run_dir.display()))?;
+        let c = checkpoint::load_newest_intact(&r.run_dir).with_context(|| format!("--resume: no usable checkpoint in {}", r.run_dir.display()))?;
         anyhow::ensure!(
             c.manifest.network == r.network && c.manifest.spatial_width == r.spec.network.spatial_width,
             "--resume: checkpoint {} is a `{}` network of width {}, the config asks for `{}` of width {}",
@@ -368,6 +368,14 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         let t0 = Instant::now();
         let stats = ppo.update(&batch, counters.version as usize);
         let update_s = t0.elapsed().as_secs_f64();
+        if stats.skipped_minibatches > 0 {
+            let senders: std::collections::BTreeSet<&str> = batch.iter().map(|b| b.actor_id.as_str()).collect();
+            tracing::warn!(
+                "update {}: skipped {} minibatch step(s) whose loss or gradient norm was not finite (batch from {senders:?}); the weights did not take them",
+                counters.version,
+                stats.skipped_minibatches
+            );
+        }
         counters.version += 1;
         counters.env_steps += batch.iter().map(|b| (b.steps * b.envs) as u64).sum::<u64>();
         for b in &batch {

@@ -69,6 +69,9 @@ pub struct BootstrapObs {
     pub visible: Vec<f32>,
 }
 
+/// How far a sender's clock (its incarnation is its start time) may run ahead of ours.
+pub const MAX_CLOCK_AHEAD_S: u64 = 60;
+
 /// Why a chunk was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Reject {
@@ -84,6 +87,8 @@ pub enum Reject {
     FromTheFuture { version: u64, current: u64 },
     #[error("incarnation {got} is older than {current}: a restarted actor's leftovers")]
     OldIncarnation { got: u64, current: u64 },
+    #[error("incarnation {got} lies more than {MAX_CLOCK_AHEAD_S} s ahead of this host's clock ({now}): forged, or a clock far off")]
+    FutureIncarnation { got: u64, now: u64 },
     #[error("sequence {got} already seen (last {last})")]
     Duplicate { got: u64, last: u64 },
     #[error("missing or invalid MAC (the run requires signed chunks: does the actor have the run's key and the same `[run] integrity`?)")]
@@ -100,6 +105,7 @@ impl Reject {
             Reject::Stale { .. } => "stale",
             Reject::FromTheFuture { .. } => "future_version",
             Reject::OldIncarnation { .. } => "old_incarnation",
+            Reject::FutureIncarnation { .. } => "future_incarnation",
             Reject::Duplicate { .. } => "duplicate",
             Reject::Unauthenticated => "unauthenticated",
         }
@@ -303,6 +309,12 @@ impl ReplayStore {
     /// Incarnation and sequence bookkeeping: a restarted actor (new incarnation) replaces its old
     /// self, whose queued chunks are dropped; replays and reorders within an incarnation are refused.
     fn check_sender(&mut self, r: Rollout) -> Result<Rollout, Reject> {
+        // An incarnation is its process's start time (ns): one far ahead of ours would make every
+        // later start of the real actor look like old leftovers, locking it out for good.
+        let now = crowdnav_proto::new_incarnation();
+        if r.incarnation > now.saturating_add(MAX_CLOCK_AHEAD_S * 1_000_000_000) {
+            return Err(Reject::FutureIncarnation { got: r.incarnation, now });
+        }
         let known = self.senders.get(&r.actor_id).copied();
         match known {
             Some(s) if r.incarnation < s.incarnation => Err(Reject::OldIncarnation { got: r.incarnation, current: s.incarnation }),

@@ -168,6 +168,21 @@ fn sequences_and_incarnations() {
 }
 
 #[test]
+fn a_forged_future_incarnation_is_refused_and_cannot_lock_the_real_actor_out() {
+    let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 5, ..cfg() });
+    s.set_version(1);
+    let real = crowdnav_proto::new_incarnation();
+    admit(&mut s, &chunk("actor-0", real, 0, 1, 1)).unwrap();
+    for forged in [u64::MAX, real + 3_600_000_000_000] {
+        assert_eq!(admit(&mut s, &chunk("actor-0", forged, 0, 1, 1)).unwrap_err().kind(), "future_incarnation");
+    }
+    admit(&mut s, &chunk("actor-0", real, 1, 1, 1)).unwrap();
+    // A restart of the real actor still replaces it.
+    admit(&mut s, &chunk("actor-0", crowdnav_proto::new_incarnation(), 0, 1, 1)).unwrap();
+    assert_eq!(s.stats().rejected["future_incarnation"], 2);
+}
+
+#[test]
 fn advancing_the_version_drops_what_is_now_too_old() {
     let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 1, ..cfg() });
     s.set_version(3);
