@@ -54,6 +54,14 @@ pub fn load_scenarios(data: Option<&Path>, env: &EnvConfig) -> anyhow::Result<Sc
     let path = dataset_path(data)?;
     let t0 = std::time::Instant::now();
     let set = crowdnav_env::load_scenarios(&path, env)?;
+    if std::env::var_os(crowdnav_env::dataset::OTHER_DATA_ENV).is_some_and(|v| v == "1") {
+        let n = set.scenarios.len();
+        tracing::warn!(
+            "{}=1: {} loaded without its checksum: {n} scenarios (the published recording gives 301)",
+            crowdnav_env::dataset::OTHER_DATA_ENV,
+            path.display()
+        );
+    }
     tracing::debug!("loaded {} scenarios from {} in {:.0} ms", set.scenarios.len(), path.display(), t0.elapsed().as_secs_f64() * 1e3);
     Ok(set)
 }

@@ -294,3 +294,23 @@ fn a_short_or_empty_shared_key_is_refused_before_anything_starts() {
         assert!(!out.status.success() && err.contains(&format!("CROWDNAV_HMAC_KEY holds {} bytes", key.len())), "{err}");
     }
 }
+
+#[test]
+fn a_truncated_recording_is_refused_unless_a_different_file_is_asked_for() {
+    // Cut at a line boundary it still parses: only the checksum tells.
+    let dir = temp_dir("truncated");
+    let text = std::fs::read_to_string(data_dir().join("hbs.csv")).unwrap();
+    let cut: String = text.split_inclusive('\n').take(42_000).collect();
+    std::fs::write(dir.join("hbs.csv"), cut).unwrap();
+    let d = dir.to_str().unwrap();
+    fails_with(&["--data", d, "scenarios"], "is not the published recording's");
+    let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(["--data", d, "scenarios", "--format", "json"])
+        .env("CROWDNAV_OTHER_DATA", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("loaded without its checksum") && err.contains("(the published recording gives 301)"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}

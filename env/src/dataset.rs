@@ -6,6 +6,8 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+use sha2::Digest;
+
 /// What kind of road user a track is. Bikes are read but ignored by the simulator (spec §14.1 item 9).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Label {
@@ -58,6 +60,9 @@ impl fmt::Display for DataError {
 }
 
 /// The columns the simulator needs, by header name (their order in the file does not matter).
+/// Set to `1` to load a recording other than the published `hbs.csv` (its sha256 unchecked).
+pub const OTHER_DATA_ENV: &str = "CROWDNAV_OTHER_DATA";
+
 const REQUIRED: [&str; 8] = [
     "frame_id", "agent_id", "pos_x", "pos_y", "label", "timestamp", "vel_x", "vel_y",
 ];
@@ -70,7 +75,8 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Reads and validates `hbs.csv`.
+    /// Reads and parses the file, and checks it is the published `hbs.csv` (its sha256) unless
+    /// [`OTHER_DATA_ENV`] is `1`.
     pub fn load(path: impl AsRef<Path>) -> Result<Dataset, DataError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|e| DataError {
@@ -78,7 +84,20 @@ impl Dataset {
             line: None,
             message: format!("cannot read the dataset: {e}"),
         })?;
-        Self::parse(path, &text)
+        let data = Self::parse(path, &text)?;
+        // A copy cut at a line boundary parses, and silently gives other scenarios and splits.
+        let sum: String = sha2::Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect();
+        if sum != crate::data_dir::HBS_SHA256 && std::env::var_os(OTHER_DATA_ENV).is_none_or(|v| v != "1") {
+            return Err(DataError {
+                file: path.to_path_buf(),
+                line: None,
+                message: format!(
+                    "sha256 {sum} is not the published recording's ({}): a truncated or edited copy? `crowdnav data fetch --force` restores it; set {OTHER_DATA_ENV}=1 to use a different file on purpose",
+                    crate::data_dir::HBS_SHA256
+                ),
+            });
+        }
+        Ok(data)
     }
 
     /// Parses the CSV text; `path` is only used in error messages.
