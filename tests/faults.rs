@@ -170,3 +170,46 @@ fn actors_die_with_a_killed_train_process_instead_of_living_on_as_orphans() {
     wait_until(Duration::from_secs(20), "both actors to exit", || pids.iter().all(|&p| !alive(p)), || logs(&[&train]));
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// A stranger on the network (a plain zenoh peer of the learner, no key) sends what the issue
+/// saw stop a run: `stop` on the control key, and a weights version whose digest is right but
+/// whose blob is junk. With the run's key set (as `config` does), neither stops anything.
+#[test]
+fn a_strangers_stop_and_junk_weights_stop_nothing() {
+    use crowdnav_proto::Message;
+    let dir = temp_dir("strangers");
+    let cfg = config(&dir, "strangers", 1, "checkpoint_every = 100");
+    let run = dir.join("run");
+    let port = free_port();
+    let l = learner(&cfg, &run, port, false, "learner.log");
+    let mut a0 = actor(&cfg, port, 0, "actor-0.log");
+    wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&l, &a0]));
+    let keys = crowdnav_transport::Keys::new(&format!("strangers-{}", std::process::id())).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        // A listening peer: gossip brings the actor to it, as it would any stranger's.
+        let zc = crowdnav_transport::ZenohConfig {
+            connect: vec![format!("tcp/127.0.0.1:{port}")],
+            listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+            shared_memory: false,
+            ..Default::default()
+        };
+        let s = crowdnav_transport::open(&zc).await.unwrap();
+        let junk = vec![7u8; 4096];
+        for _ in 0..10 {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            s.put(keys.control(), "stop").await.unwrap();
+            for c in crowdnav_proto::split_weights(1_000_000, &junk, crowdnav_transport::WEIGHT_CHUNK_BYTES, crowdnav_proto::Integrity::Sha256) {
+                s.put(keys.weights(), c.encode_to_vec()).await.unwrap();
+            }
+        }
+        s.close().await.unwrap();
+    });
+    let at = last_version(&run);
+    wait_until(LIMIT, "three more updates", || last_version(&run) >= at + 3, || logs(&[&l, &a0]));
+    assert!(a0.wait(Duration::from_millis(10)).is_none(), "the actor exited:\n{}", a0.log_text());
+    let log = a0.log_text();
+    assert!(log.contains("refused a control message") && log.contains("unsigned"), "{log}");
+    assert!(log.contains("refused weights version 1000000"), "{log}");
+    std::fs::remove_dir_all(dir).ok();
+}

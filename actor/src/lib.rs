@@ -116,7 +116,10 @@ pub struct ActorRun {
 /// Runs the actor until `stop` is set or the learner says stop.
 pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let mut link = rt.block_on(Link::open(&a.link, &a.run, &a.actor_id))?;
+    let check_cfg = a.policy.clone();
+    let check: crowdnav_transport::WeightsCheck =
+        Arc::new(move |blob| crowdnav_policy::from_bytes(&check_cfg, blob, &Device::flex()).map(drop).map_err(|e| format!("{e:#}")));
+    let mut link = rt.block_on(Link::open(&a.link, &a.run, &a.actor_id, check, a.chunk_key.clone()))?;
     let learner_stop = link.learner_stop();
     let stopped = || a.stop.load(Ordering::Relaxed) || learner_stop.load(Ordering::Relaxed);
     let deadline = Duration::from_secs_f64(a.settings.connect_timeout_s);
@@ -135,6 +138,8 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let inc = crowdnav_proto::new_incarnation();
     let mut sequence = 0u64;
     let mut env_steps = 0u64;
+    // The (learner, version) of weights that would not load: not "newer" again.
+    let mut refused: Option<(u64, u64)> = None;
     let t_start = Instant::now();
     while !stopped() {
         let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
@@ -152,7 +157,9 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
         tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());
         // New weights are applied between chunks only; in sync mode the next chunk waits for them.
         // A restarted learner (another incarnation) is followed even to a lower version.
-        let newer = |w: &Option<Weights>| w.as_ref().is_some_and(|w| w.learner != held.learner || w.version > held.version);
+        let newer = |w: &Option<Weights>| {
+            w.as_ref().is_some_and(|w| (w.learner != held.learner || w.version > held.version) && refused != Some((w.learner, w.version)))
+        };
         if a.sync {
             let (mut waited, mut since_sent) = (Instant::now(), Instant::now());
             loop {
@@ -178,9 +185,19 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
             }
         }
         if newer(&latest.borrow()) {
-            (held, model) = load_latest(&latest, &a.policy, &device)?;
-            if held.version <= version {
-                tracing::info!("{}: new learner incarnation; continuing at its policy version {}", a.actor_id, held.version);
+            match load_latest(&latest, &a.policy, &device) {
+                Ok(loaded) => {
+                    (held, model) = loaded;
+                    if held.version <= version {
+                        tracing::info!("{}: new learner incarnation; continuing at its policy version {}", a.actor_id, held.version);
+                    }
+                }
+                // Never fatal: one bad blob must not stop the actor; it keeps the model it has.
+                Err(e) => {
+                    let w = latest.borrow().as_ref().map(|w| (w.learner, w.version));
+                    tracing::error!("{}: cannot use weights {w:?} ({e:#}); keeping policy version {}", a.actor_id, held.version);
+                    refused = w;
+                }
             }
         }
         latest.mark_unchanged();

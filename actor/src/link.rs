@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use crowdnav_rpc::{Backoff, Bytes, ClientOptions, RolloutSink};
-use crowdnav_transport::{ControlListener, Keys, LatestWeights, WeightsListener, ZenohConfig, zenoh};
+use crowdnav_transport::{ControlListener, Keys, LatestWeights, WeightsCheck, WeightsListener, ZenohConfig, zenoh};
 
 /// How to reach the learner.
 #[derive(Debug, Clone)]
@@ -37,14 +37,18 @@ pub(crate) enum Link {
 }
 
 impl Link {
-    pub(crate) async fn open(config: &LinkConfig, run: &str, actor_id: &str) -> anyhow::Result<Link> {
+    /// `check` refuses zenoh weights the actor cannot use (over gRPC the token and TLS stand
+    /// between the actor and strangers).
+    /// `key` (the run's shared key, when set) is the one the learner's control messages must be
+    /// signed with.
+    pub(crate) async fn open(config: &LinkConfig, run: &str, actor_id: &str, check: WeightsCheck, key: Option<crowdnav_proto::ChunkKey>) -> anyhow::Result<Link> {
         Ok(match config {
             LinkConfig::Zenoh(zenoh) => {
                 let keys = Keys::new(run)?;
                 let session = crowdnav_transport::open(zenoh).await?;
-                let listener = WeightsListener::new(&session, &keys).await?;
+                let listener = WeightsListener::new(&session, &keys, check).await?;
                 let publisher = crowdnav_transport::rollout_publisher(&session, &keys, actor_id).await?;
-                let control = crowdnav_transport::control_subscriber(&session, &keys).await?;
+                let control = crowdnav_transport::control_subscriber(&session, &keys, key).await?;
                 Link::Zenoh { session, keys, listener, publisher, control }
             }
             LinkConfig::Grpc { url, opts } => {

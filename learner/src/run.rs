@@ -433,7 +433,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         last_checkpoint = Some(write_checkpoint(&ppo, counters)?);
     }
     let last_checkpoint = last_checkpoint.or_else(|| checkpoint::resolve(&r.run_dir).ok());
-    let _ = rt.block_on(crowdnav_transport::send_stop(&session, &keys));
+    let _ = rt.block_on(crowdnav_transport::send_stop(&session, &keys, r.chunk_key.as_ref()));
     if let Some(server) = server {
         rt.block_on(server.shutdown())?;
     }

@@ -244,6 +244,40 @@ pub fn verify_chunk(chunk: &RolloutChunk, key: &ChunkKey) -> bool {
     verify_encoded(&chunk.encode_to_vec(), key)
 }
 
+/// How old (or how far ahead) a signed control message may be: a captured one cannot be
+/// replayed later.
+pub const CONTROL_MAX_AGE_S: u64 = 60;
+
+/// A control message (`stop`) for run `run`, signed with the run's key when there is one:
+/// `command`, or `command <time ns> <MAC hex>` where the MAC covers the run, the command and the
+/// time.
+pub fn encode_control(command: &str, run: &str, key: Option<&ChunkKey>) -> Vec<u8> {
+    let Some(key) = key else { return command.as_bytes().to_vec() };
+    let now = new_incarnation().to_string();
+    let tag = key.tag(&[b"crowdnav control\n", run.as_bytes(), b"\n", command.as_bytes(), b"\n", now.as_bytes()]);
+    format!("{command} {now} {}", tag.iter().map(|b| format!("{b:02x}")).collect::<String>()).into_bytes()
+}
+
+/// The command of a control message for run `run`; with a key, only a validly signed one no
+/// older and no further ahead than [`CONTROL_MAX_AGE_S`].
+pub fn decode_control(bytes: &[u8], run: &str, key: Option<&ChunkKey>) -> Result<String, &'static str> {
+    let text = std::str::from_utf8(bytes).map_err(|_| "not UTF-8")?;
+    let mut parts = text.split(' ');
+    let command = parts.next().filter(|c| !c.is_empty()).ok_or("empty")?;
+    let Some(key) = key else {
+        return if parts.next().is_none() { Ok(command.to_string()) } else { Err("malformed") };
+    };
+    let (Some(time), Some(mac), None) = (parts.next(), parts.next(), parts.next()) else { return Err("unsigned") };
+    let t: u64 = time.parse().map_err(|_| "malformed time")?;
+    let now = new_incarnation();
+    if t.abs_diff(now) > CONTROL_MAX_AGE_S * 1_000_000_000 {
+        return Err("expired");
+    }
+    let tag = key.tag(&[b"crowdnav control\n", run.as_bytes(), b"\n", command.as_bytes(), b"\n", time.as_bytes()]);
+    let hex: String = tag.iter().map(|b| format!("{b:02x}")).collect();
+    if constant_time_eq::constant_time_eq(hex.as_bytes(), mac.as_bytes()) { Ok(command.to_string()) } else { Err("bad MAC") }
+}
+
 /// Splits a weights blob into chunks of at most `chunk_bytes`, each carrying the blob's digest.
 pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize, integrity: Integrity) -> Vec<WeightsChunk> {
     let digest = integrity.digest(blob);
@@ -416,6 +450,25 @@ impl WeightsAssembler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn control_messages_are_signed_with_the_run_key_and_anything_else_is_refused() {
+        let key = ChunkKey::new(Integrity::Sha256, b"0123456789abcdef");
+        let signed = encode_control("stop", "run-a", Some(&key));
+        assert_eq!(decode_control(&signed, "run-a", Some(&key)), Ok("stop".into()));
+        assert_eq!(decode_control(b"stop", "run-a", Some(&key)), Err("unsigned"));
+        assert_eq!(decode_control(&signed, "run-b", Some(&key)), Err("bad MAC"));
+        let other = ChunkKey::new(Integrity::Sha256, b"another key, 16+");
+        assert_eq!(decode_control(&signed, "run-a", Some(&other)), Err("bad MAC"));
+        let text = String::from_utf8(signed).unwrap();
+        let mut p = text.split(' ');
+        let (cmd, t, mac) = (p.next().unwrap(), p.next().unwrap(), p.next().unwrap());
+        let old = format!("{cmd} {} {mac}", t.parse::<u64>().unwrap() - 120_000_000_000);
+        assert_eq!(decode_control(old.as_bytes(), "run-a", Some(&key)), Err("expired"));
+        // Without a key the run takes plain commands, as before.
+        assert_eq!(decode_control(b"stop", "run-a", None), Ok("stop".into()));
+        assert_eq!(encode_control("stop", "run-a", None), b"stop".to_vec());
+    }
 
     #[test]
     fn tensors_round_trip_and_check_their_size() {

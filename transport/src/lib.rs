@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
-use crowdnav_proto::{Integrity, Message, WeightsAssembler, WeightsChunk, split_weights};
+use crowdnav_proto::{ChunkKey, Integrity, Message, WeightsAssembler, WeightsChunk, split_weights};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::bytes::ZBytes;
@@ -302,14 +302,24 @@ impl ControlListener {
     }
 }
 
-pub async fn control_subscriber(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<ControlListener> {
+/// Listens for the learner's commands; with the run's key, only signed ones count (anyone on
+/// the network could otherwise stop every actor with one message). Refusals are logged at the
+/// 1st, 2nd, 4th, 8th … one, so a flood cannot flood the log.
+pub async fn control_subscriber(session: &zenoh::Session, keys: &Keys, key: Option<ChunkKey>) -> anyhow::Result<ControlListener> {
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
+    let run = keys.run.clone();
+    let refused = std::sync::atomic::AtomicU64::new(0);
     let subscriber = session
         .declare_subscriber(keys.control())
-        .callback(move |sample| {
-            if sample.payload().to_bytes().as_ref() == b"stop" {
-                flag.store(true, Ordering::Relaxed);
+        .callback(move |sample| match crowdnav_proto::decode_control(&sample.payload().to_bytes(), &run, key.as_ref()) {
+            Ok(c) if c == "stop" => flag.store(true, Ordering::Relaxed),
+            Ok(c) => tracing::warn!("ignored unknown control command `{c}`"),
+            Err(why) => {
+                let n = refused.fetch_add(1, Ordering::Relaxed) + 1;
+                if n.is_power_of_two() {
+                    tracing::warn!("refused a control message on {} ({why}); {n} refused so far", sample.key_expr());
+                }
             }
         })
         .await
@@ -317,9 +327,10 @@ pub async fn control_subscriber(session: &zenoh::Session, keys: &Keys) -> anyhow
     Ok(ControlListener { _subscriber: subscriber, stop })
 }
 
-/// Tells every actor of the run to finish.
-pub async fn send_stop(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<()> {
-    session.put(keys.control(), "stop").await.map_err(|e| anyhow::anyhow!("send stop: {e}"))
+/// Tells every actor of the run to finish (signed with the run's key when there is one).
+pub async fn send_stop(session: &zenoh::Session, keys: &Keys, key: Option<&ChunkKey>) -> anyhow::Result<()> {
+    let msg = crowdnav_proto::encode_control("stop", &keys.run, key);
+    session.put(keys.control(), msg).await.map_err(|e| anyhow::anyhow!("send stop: {e}"))
 }
 
 /// The learner's side of weight distribution: broadcasts each new version and answers
@@ -460,21 +471,38 @@ pub type LatestWeights = tokio::sync::watch::Receiver<Option<Weights>>;
 pub struct WeightsListener {
     _subscriber: zenoh::pubsub::Subscriber<()>,
     rx: LatestWeights,
-    tx: Arc<tokio::sync::watch::Sender<Option<Weights>>>,
+    sink: Arc<Sink>,
+}
+
+/// What a receiver accepts as weights: `Err(why)` for a blob it cannot use (one that does not
+/// decode into its network). Such a blob never becomes the latest version, so a junk version
+/// with a valid digest can neither stop an actor nor hide the real version behind it.
+pub type WeightsCheck = Arc<dyn Fn(&[u8]) -> Result<(), String> + Send + Sync>;
+
+/// Where assembled versions go: checked, then into the watch channel.
+struct Sink {
+    tx: tokio::sync::watch::Sender<Option<Weights>>,
+    check: WeightsCheck,
+    rejected: std::sync::atomic::AtomicU64,
 }
 
 impl WeightsListener {
-    pub async fn new(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<WeightsListener> {
+    pub async fn new(session: &zenoh::Session, keys: &Keys, check: WeightsCheck) -> anyhow::Result<WeightsListener> {
         let (tx, rx) = tokio::sync::watch::channel(None);
-        let tx = Arc::new(tx);
-        let sink = tx.clone();
+        let sink = Arc::new(Sink { tx, check, rejected: Default::default() });
+        let to = sink.clone();
         let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
         let subscriber = session
             .declare_subscriber(keys.weights())
-            .callback(move |sample| offer(&sink, &assembler, &sample.payload().to_bytes()))
+            .callback(move |sample| offer(&to, &assembler, &sample.payload().to_bytes()))
             .await
             .map_err(|e| anyhow::anyhow!("declare weights subscriber: {e}"))?;
-        Ok(WeightsListener { _subscriber: subscriber, rx, tx })
+        Ok(WeightsListener { _subscriber: subscriber, rx, sink })
+    }
+
+    /// Whole versions refused by the check so far.
+    pub fn rejected(&self) -> u64 {
+        self.sink.rejected.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub fn latest(&self) -> LatestWeights {
@@ -513,7 +541,7 @@ impl WeightsListener {
         let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
-                offer(&self.tx, &assembler, &sample.payload().to_bytes());
+                offer(&self.sink, &assembler, &sample.payload().to_bytes());
             }
         }
         Ok(())
@@ -522,14 +550,19 @@ impl WeightsListener {
 
 /// Feeds an encoded chunk to an assembler and publishes a completed version if it is newer, or
 /// from another learner incarnation.
-fn offer(tx: &tokio::sync::watch::Sender<Option<Weights>>, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
+fn offer(sink: &Sink, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
     let mut assembler = assembler.lock().expect("assembler lock");
     let done = assembler.push_encoded(chunk);
     let learner = assembler.learner();
     drop(assembler);
     match done {
         Ok(Some((version, blob))) => {
-            tx.send_if_modified(|cur| {
+            if let Err(why) = (sink.check)(&blob) {
+                let n = sink.rejected.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                tracing::warn!("refused weights version {version} of learner {learner} ({} bytes): {why} ({n} refused so far)", blob.len());
+                return;
+            }
+            sink.tx.send_if_modified(|cur| {
                 if cur.as_ref().is_none_or(|w| w.learner != learner || version > w.version) {
                     *cur = Some(Weights { learner, version, blob: Arc::new(blob) });
                     true
@@ -614,7 +647,7 @@ mod tests {
             .background()
             .await
             .unwrap();
-        let listener = WeightsListener::new(&session, keys).await.unwrap();
+        let listener = WeightsListener::new(&session, keys, Arc::new(|_| Ok(()))).await.unwrap();
         (session, listener, in_shm)
     }
 
@@ -632,6 +665,38 @@ mod tests {
         let mut rx = l.latest();
         let w = tokio::time::timeout(Duration::from_secs(20), rx.wait_for(|w| w.as_ref().is_some_and(|w| w.version == v))).await;
         w.expect("weights in time").unwrap().clone().unwrap()
+    }
+
+    /// A version the receiver cannot use (here: not starting with its magic) is refused and
+    /// counted; the real version of the same number still gets through after it.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn weights_the_receiver_cannot_use_are_refused_without_hiding_the_real_ones() {
+        let port = free_port();
+        let learner = open(&ZenohConfig { listen: vec![format!("tcp/127.0.0.1:{port}")], shared_memory: false, ..Default::default() }).await.unwrap();
+        let keys = Keys::new(&format!("check-test-{}", std::process::id())).unwrap();
+        let broadcaster = WeightsBroadcaster::new(&learner, &keys, Integrity::Sha256, false).await.unwrap();
+        let session = open(&ZenohConfig { connect: vec![format!("tcp/127.0.0.1:{port}")], shared_memory: false, ..Default::default() }).await.unwrap();
+        let check: WeightsCheck = Arc::new(|b| if b.starts_with(b"GOOD") { Ok(()) } else { Err("invalid magic number".into()) });
+        let listener = WeightsListener::new(&session, &keys, check).await.unwrap();
+        for _ in 0..100 {
+            broadcaster.publish(0, b"GOOD v0").await.unwrap();
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if listener.latest().borrow().is_some() {
+                break;
+            }
+        }
+        broadcaster.publish(1, b"junk with a valid digest").await.unwrap();
+        tokio::time::timeout(Duration::from_secs(20), async {
+            while listener.rejected() == 0 {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await
+        .expect("the junk version was seen");
+        assert_eq!(listener.latest().borrow().as_ref().unwrap().version, 0);
+        broadcaster.publish(1, b"GOOD v1").await.unwrap();
+        assert_eq!(*wait_version(&listener, 1).await.blob, b"GOOD v1".to_vec());
+        assert_eq!(listener.rejected(), 1);
     }
 
     /// Where this process may use zenoh's shared memory, a same-host receiver that offers it gets
