@@ -172,8 +172,9 @@ fn actors_die_with_a_killed_train_process_instead_of_living_on_as_orphans() {
 }
 
 /// A stranger on the network (a plain zenoh peer of the learner, no key) sends what the issue
-/// saw stop a run: `stop` on the control key, and a weights version whose digest is right but
-/// whose blob is junk. With the run's key set (as `config` does), neither stops anything.
+/// saw stop a run: `stop` on the control key, and a weights version whose SHA-256 is right but
+/// whose blob is junk. With the run's key set (as `config` does), control messages and weights
+/// must carry its MAC: neither stops anything.
 #[test]
 fn a_strangers_stop_and_junk_weights_stop_nothing() {
     use crowdnav_proto::Message;
@@ -210,6 +211,6 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     assert!(a0.wait(Duration::from_millis(10)).is_none(), "the actor exited:\n{}", a0.log_text());
     let log = a0.log_text();
     assert!(log.contains("refused a control message") && log.contains("unsigned"), "{log}");
-    assert!(log.contains("refused weights version 1000000"), "{log}");
+    assert!(log.contains("version 1000000: not sealed with the run's key"), "{log}");
     std::fs::remove_dir_all(dir).ok();
 }

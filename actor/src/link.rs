@@ -38,22 +38,21 @@ pub(crate) enum Link {
 
 impl Link {
     /// `check` refuses zenoh weights the actor cannot use (over gRPC the token and TLS stand
-    /// between the actor and strangers).
-    /// `key` (the run's shared key, when set) is the one the learner's control messages must be
-    /// signed with.
+    /// between the actor and strangers); `key` (the run's shared key, when set) is the one the
+    /// learner's weights and control messages must be sealed with.
     pub(crate) async fn open(config: &LinkConfig, run: &str, actor_id: &str, check: WeightsCheck, key: Option<crowdnav_proto::ChunkKey>) -> anyhow::Result<Link> {
         Ok(match config {
             LinkConfig::Zenoh(zenoh) => {
                 let keys = Keys::new(run)?;
                 let session = crowdnav_transport::open(zenoh).await?;
-                let listener = WeightsListener::new(&session, &keys, check).await?;
+                let listener = WeightsListener::new(&session, &keys, check, key.clone()).await?;
                 let publisher = crowdnav_transport::rollout_publisher(&session, &keys, actor_id).await?;
                 let control = crowdnav_transport::control_subscriber(&session, &keys, key).await?;
                 Link::Zenoh { session, keys, listener, publisher, control }
             }
             LinkConfig::Grpc { url, opts } => {
                 // Both clients retry forever: a learner that goes away may come back resumed.
-                let (latest, follower) = crowdnav_rpc::follow_weights(url, opts.clone(), Backoff::default());
+                let (latest, follower) = crowdnav_rpc::follow_weights(url, opts.clone(), Backoff::default(), key);
                 let sink = RolloutSink::new(url, opts.clone(), actor_id, Backoff::default());
                 Link::Grpc { url: url.clone(), sink, latest, follower }
             }

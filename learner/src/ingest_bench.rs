@@ -228,7 +228,7 @@ async fn broadcast(learner: &crowdnav_transport::zenoh::Session, shared_memory: 
     let mut receivers = Vec::new();
     for _ in 0..b.weight_receivers {
         let s = crowdnav_transport::open(&loopback(Some(port), b.shared_memory)?).await?;
-        let l = WeightsListener::new(&s, keys, std::sync::Arc::new(|_| Ok(()))).await?;
+        let l = WeightsListener::new(&s, keys, std::sync::Arc::new(|_| Ok(())), None).await?;
         receivers.push((s, l));
     }
     // Every receiver must be connected before the clock starts: version 0 reaches them all.

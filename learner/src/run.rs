@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use burn::tensor::{Bytes, Device};
 use crowdnav_policy::{PolicyConfig, PolicySpec};
-use crowdnav_proto::EpisodeStats;
+use crowdnav_proto::{EpisodeStats, Seal};
 use crowdnav_replay::{AdmissionConfig, ReplayStore};
 use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerTls, Services, StatusSnapshot, WeightsHub};
 use crowdnav_transport::zenoh::{handlers::FifoChannelHandler, pubsub::Subscriber, sample::Sample};
@@ -281,7 +281,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
 
     let (session, broadcaster, subscriber) = rt.block_on(async {
         let session = crowdnav_transport::open(&r.zenoh).await?;
-        let b = WeightsBroadcaster::new(&session, &keys, r.integrity, r.zenoh.shared_memory_in_use()).await?;
+        let b = WeightsBroadcaster::new(&session, &keys, Seal::of(r.integrity, r.chunk_key.as_ref()), r.zenoh.shared_memory_in_use()).await?;
         let from = match r.settings.rollouts_from {
             RolloutsFrom::Actors => keys.all_rollouts(),
             RolloutsFrom::Replay => keys.all_admitted(),
@@ -298,7 +298,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
             // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
             std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
             let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
-            let hub = WeightsHub::new(r.integrity);
+            let hub = WeightsHub::new(Seal::of(r.integrity, r.chunk_key.as_ref()));
             let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
             let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
             tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());

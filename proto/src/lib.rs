@@ -278,6 +278,51 @@ pub fn decode_control(bytes: &[u8], run: &str, key: Option<&ChunkKey>) -> Result
     if constant_time_eq::constant_time_eq(hex.as_bytes(), mac.as_bytes()) { Ok(command.to_string()) } else { Err("bad MAC") }
 }
 
+/// What seals a weights blob: its digest (integrity only), or with the run's key a MAC over the
+/// version, the learner incarnation and the blob (origin too: no one without the key can offer
+/// weights, nor replay a version under another number or incarnation).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Seal {
+    Digest(Integrity),
+    Keyed(ChunkKey),
+}
+
+impl From<Integrity> for Seal {
+    fn from(i: Integrity) -> Seal {
+        Seal::Digest(i)
+    }
+}
+
+impl Seal {
+    /// The seal of `key`, or the plain digest of `integrity` without one.
+    pub fn of(integrity: Integrity, key: Option<&ChunkKey>) -> Seal {
+        key.map_or(Seal::Digest(integrity), |k| Seal::Keyed(k.clone()))
+    }
+
+    pub fn integrity(&self) -> Integrity {
+        match self {
+            Seal::Digest(i) => *i,
+            Seal::Keyed(k) => k.integrity(),
+        }
+    }
+
+    fn seal(&self, version: u64, learner: u64, blob: &[u8]) -> Vec<u8> {
+        match self {
+            Seal::Digest(i) => i.digest(blob),
+            Seal::Keyed(k) => k.tag(&[b"crowdnav weights\n", &version.to_le_bytes(), &learner.to_le_bytes(), blob]).to_vec(),
+        }
+    }
+}
+
+/// [`split_weights`] of learner incarnation `learner`, sealed with `seal`.
+pub fn seal_weights(version: u64, learner: u64, blob: &[u8], chunk_bytes: usize, seal: &Seal) -> Vec<WeightsChunk> {
+    let digest: prost::bytes::Bytes = seal.seal(version, learner, blob).into();
+    split_weights(version, blob, chunk_bytes, seal.integrity())
+        .into_iter()
+        .map(|c| WeightsChunk { learner_incarnation: learner, digest: digest.clone(), ..c })
+        .collect()
+}
+
 /// Splits a weights blob into chunks of at most `chunk_bytes`, each carrying the blob's digest.
 pub fn split_weights(version: u64, blob: &[u8], chunk_bytes: usize, integrity: Integrity) -> Vec<WeightsChunk> {
     let digest = integrity.digest(blob);
@@ -333,6 +378,8 @@ pub struct WeightsAssembler {
     integrity: Integrity,
     total: u64,
     max_bytes: u64,
+    /// With the run's key, only versions sealed with it ([`Seal::Keyed`]) complete.
+    key: Option<ChunkKey>,
 }
 
 /// The field number of `WeightsChunk.data` in `crowdnav.proto`.
@@ -342,6 +389,11 @@ impl WeightsAssembler {
     /// `max_bytes` bounds the blob a sender can make us hold.
     pub fn new(max_bytes: u64) -> WeightsAssembler {
         WeightsAssembler { max_bytes, ..Default::default() }
+    }
+
+    /// Requires versions sealed with `key` (none: a plain digest is enough).
+    pub fn with_key(self, key: Option<ChunkKey>) -> WeightsAssembler {
+        WeightsAssembler { key, ..self }
     }
 
     /// Adds a decoded chunk; returns `(version, blob)` once a version is complete and verified.
@@ -373,7 +425,7 @@ impl WeightsAssembler {
         let integrity = Integrity::from_wire(c.digest_algorithm)
             .ok_or_else(|| WireError::Weights(format!("version {}: unknown digest algorithm {}", c.version, c.digest_algorithm)))?;
         if c.learner_incarnation != self.learner {
-            *self = WeightsAssembler { learner: c.learner_incarnation, max_bytes: self.max_bytes, ..Default::default() };
+            *self = WeightsAssembler { learner: c.learner_incarnation, max_bytes: self.max_bytes, key: self.key.take(), ..Default::default() };
         }
         if self.completed.is_some_and(|done| c.version <= done) {
             return Ok(None);
@@ -434,8 +486,20 @@ impl WeightsAssembler {
         }
         let blob = std::mem::take(&mut self.blob);
         let version = self.version.take().expect("set above");
-        if self.integrity.digest(&blob) != self.digest {
-            return Err(WireError::Weights(format!("version {version}: reassembled blob fails its {} digest", self.integrity.name())));
+        match &self.key {
+            Some(key) => {
+                let want = Seal::Keyed(key.clone()).seal(version, self.learner, &blob);
+                if key.integrity() != self.integrity || !constant_time_eq::constant_time_eq(&want, &self.digest) {
+                    return Err(WireError::Weights(format!(
+                        "version {version}: not sealed with the run's key ({} MAC; does the learner have the same key and `[run] integrity`?)",
+                        key.integrity().name()
+                    )));
+                }
+            }
+            None if self.integrity.digest(&blob) != self.digest => {
+                return Err(WireError::Weights(format!("version {version}: reassembled blob fails its {} digest", self.integrity.name())));
+            }
+            None => {}
         }
         self.completed = Some(version);
         Ok(Some((version, blob)))
@@ -450,6 +514,28 @@ impl WeightsAssembler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn with_a_key_only_weights_sealed_with_it_for_their_version_and_learner_complete() {
+        let key = ChunkKey::new(Integrity::Sha256, b"0123456789abcdef");
+        let blob: Vec<u8> = (0..10_000u32).map(|i| (i % 251) as u8).collect();
+        let keyed = || WeightsAssembler::new(1 << 20).with_key(Some(key.clone()));
+        let push_all = |a: &mut WeightsAssembler, chunks: Vec<WeightsChunk>| chunks.into_iter().map(|c| a.push(c)).last().unwrap();
+        let sealed = seal_weights(5, 77, &blob, 4096, &Seal::of(Integrity::Sha256, Some(&key)));
+        assert_eq!(push_all(&mut keyed(), sealed.clone()).unwrap(), Some((5, blob.clone())));
+        // A plain digest (what anyone can compute), another key, or the same seal under another
+        // version or learner does not complete.
+        let plain = seal_weights(5, 77, &blob, 4096, &Seal::Digest(Integrity::Sha256));
+        let other = seal_weights(5, 77, &blob, 4096, &Seal::Keyed(ChunkKey::new(Integrity::Sha256, b"another key, 16+")));
+        let renumbered: Vec<_> = sealed.iter().cloned().map(|c| WeightsChunk { version: 6, ..c }).collect();
+        let moved: Vec<_> = sealed.iter().cloned().map(|c| WeightsChunk { learner_incarnation: 78, ..c }).collect();
+        for bad in [plain.clone(), other, renumbered, moved] {
+            let err = push_all(&mut keyed(), bad).unwrap_err().to_string();
+            assert!(err.contains("not sealed with the run's key"), "{err}");
+        }
+        // Without a key the plain digest is what counts, as before.
+        assert_eq!(push_all(&mut WeightsAssembler::new(1 << 20), plain).unwrap(), Some((5, blob)));
+    }
 
     #[test]
     fn control_messages_are_signed_with_the_run_key_and_anything_else_is_refused() {

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use crowdnav_proto::{Integrity, WeightsAssembler, WeightsChunk, split_weights};
+use crowdnav_proto::{ChunkKey, Seal, WeightsAssembler, WeightsChunk, seal_weights};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
@@ -34,23 +34,20 @@ struct Published {
 #[derive(Debug, Clone)]
 pub struct WeightsHub {
     incarnation: u64,
-    integrity: Integrity,
+    seal: Seal,
     latest: Arc<watch::Sender<Option<Arc<Published>>>>,
 }
 
 impl WeightsHub {
     /// A hub with a fresh learner incarnation, stamped on every chunk: actors adopt a restarted
     /// learner's (lower) versions because the incarnation changed.
-    pub fn new(integrity: Integrity) -> WeightsHub {
-        WeightsHub { incarnation: crowdnav_proto::new_incarnation(), integrity, latest: Arc::new(watch::channel(None).0) }
+    pub fn new(seal: impl Into<Seal>) -> WeightsHub {
+        WeightsHub { incarnation: crowdnav_proto::new_incarnation(), seal: seal.into(), latest: Arc::new(watch::channel(None).0) }
     }
 
     /// Makes `blob` version `version` and wakes every subscriber (cheap; callable from sync code).
     pub fn publish(&self, version: u64, blob: &[u8]) {
-        let chunks = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
-            .into_iter()
-            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c })
-            .collect();
+        let chunks = seal_weights(version, self.incarnation, blob, WEIGHT_CHUNK_BYTES, &self.seal);
         self.latest.send_replace(Some(Arc::new(Published { version, chunks })));
     }
 
@@ -148,16 +145,17 @@ async fn client(url: &str, opts: &ClientOptions) -> anyhow::Result<WeightsServic
 
 /// Subscribes to the learner's weights: its latest version first (unless `after` — a version and
 /// its learner incarnation — says the caller has it), then each new one.
-pub async fn subscribe_weights(url: &str, after: Option<(u64, u64)>, opts: &ClientOptions) -> anyhow::Result<WeightsStream> {
+/// With `key` (the run's), only versions sealed with it complete.
+pub async fn subscribe_weights(url: &str, after: Option<(u64, u64)>, opts: &ClientOptions, key: Option<&ChunkKey>) -> anyhow::Result<WeightsStream> {
     let request = SubscribeWeightsRequest { after_version: after.map(|(v, _)| v), learner_incarnation: after.map_or(0, |(_, l)| l) };
     let inner = client(url, opts).await?.subscribe(request).await.with_context(|| format!("{url}: Subscribe"))?.into_inner();
-    Ok(WeightsStream { inner, assembler: WeightsAssembler::new(MAX_WEIGHTS_BYTES) })
+    Ok(WeightsStream { inner, assembler: WeightsAssembler::new(MAX_WEIGHTS_BYTES).with_key(key.cloned()) })
 }
 
 /// The learner's latest weights, once.
-pub async fn latest_weights(url: &str, opts: &ClientOptions) -> anyhow::Result<Weights> {
+pub async fn latest_weights(url: &str, opts: &ClientOptions, key: Option<&ChunkKey>) -> anyhow::Result<Weights> {
     let inner = client(url, opts).await?.latest(LatestWeightsRequest {}).await.with_context(|| format!("{url}: Latest"))?.into_inner();
-    let mut stream = WeightsStream { inner, assembler: WeightsAssembler::new(MAX_WEIGHTS_BYTES) };
+    let mut stream = WeightsStream { inner, assembler: WeightsAssembler::new(MAX_WEIGHTS_BYTES).with_key(key.cloned()) };
     stream.next().await?.ok_or_else(|| anyhow::anyhow!("{url}: the weights stream ended before a whole version"))
 }
 
@@ -165,7 +163,7 @@ pub async fn latest_weights(url: &str, opts: &ClientOptions) -> anyhow::Result<W
 /// version into the returned receiver, and resubscribes with `backoff` when the stream breaks
 /// (asking only for versions it does not have). The task ends when every receiver is dropped, or
 /// with an error on a refusal that retrying cannot fix (a wrong token).
-pub fn follow_weights(url: &str, opts: ClientOptions, backoff: Backoff) -> (LatestWeights, tokio::task::JoinHandle<anyhow::Result<()>>) {
+pub fn follow_weights(url: &str, opts: ClientOptions, backoff: Backoff, key: Option<ChunkKey>) -> (LatestWeights, tokio::task::JoinHandle<anyhow::Result<()>>) {
     let (tx, rx) = watch::channel(None::<Weights>);
     let url = url.to_string();
     let task = tokio::spawn(async move {
@@ -174,7 +172,7 @@ pub fn follow_weights(url: &str, opts: ClientOptions, backoff: Backoff) -> (Late
         loop {
             let have = tx.borrow().as_ref().map(|w| (w.version, w.learner));
             let result = async {
-                let mut stream = subscribe_weights(&url, have, &opts).await?;
+                let mut stream = subscribe_weights(&url, have, &opts, key.as_ref()).await?;
                 while let Some(w) = stream.next().await? {
                     delay = backoff.initial;
                     unreachable_since = None;

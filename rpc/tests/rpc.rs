@@ -284,7 +284,7 @@ async fn weights_subscribers_get_the_latest_then_every_version_in_order() {
     hub.publish(0, &blob(0));
     let server = crowdnav_rpc::spawn(Services { weights: Some(hub.clone()), ..Default::default() }, local()).await.unwrap();
     let (url, opts) = (server.url(), ClientOptions::default());
-    let mut sub = crowdnav_rpc::subscribe_weights(&url, None, &opts).await.unwrap();
+    let mut sub = crowdnav_rpc::subscribe_weights(&url, None, &opts, None).await.unwrap();
     let w0 = next_weights(&mut sub).await;
     assert_eq!((w0.version, w0.learner, w0.blob.as_slice()), (0, hub.incarnation(), blob(0).as_slice()));
     for v in 1..=2 {
@@ -303,15 +303,15 @@ async fn weights_subscribers_get_the_latest_then_every_version_in_order() {
         assert_eq!(w.blob.as_slice(), blob(w.version).as_slice());
         last = w.version;
     }
-    assert_eq!(crowdnav_rpc::latest_weights(&url, &opts).await.unwrap().version, 10);
+    assert_eq!(crowdnav_rpc::latest_weights(&url, &opts, None).await.unwrap().version, 10);
 
     // A resubscriber that has version 10 of this learner waits for 11.
-    let mut again = crowdnav_rpc::subscribe_weights(&url, Some((10, hub.incarnation())), &opts).await.unwrap();
+    let mut again = crowdnav_rpc::subscribe_weights(&url, Some((10, hub.incarnation())), &opts, None).await.unwrap();
     hub.publish(11, b"eleven");
     assert_eq!(next_weights(&mut again).await.version, 11);
 
     // The background follower keeps an actor's receiver current.
-    let (mut latest, task) = crowdnav_rpc::follow_weights(&url, opts.clone(), quick());
+    let (mut latest, task) = crowdnav_rpc::follow_weights(&url, opts.clone(), quick(), None);
     tokio::time::timeout(WAIT, latest.wait_for(|w| w.as_ref().is_some_and(|w| w.version == 11))).await.unwrap().unwrap();
     hub.publish(12, b"twelve");
     let w = tokio::time::timeout(WAIT, latest.wait_for(|w| w.as_ref().is_some_and(|w| w.version == 12))).await.unwrap().unwrap().clone().unwrap();

@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
-use crowdnav_proto::{ChunkKey, Integrity, Message, WeightsAssembler, WeightsChunk, split_weights};
+use crowdnav_proto::{ChunkKey, Message, Seal, WeightsAssembler, WeightsChunk, seal_weights};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::bytes::ZBytes;
@@ -338,7 +338,7 @@ pub async fn send_stop(session: &zenoh::Session, keys: &Keys, key: Option<&Chunk
 pub struct WeightsBroadcaster {
     /// This learner process's incarnation, stamped on every chunk.
     incarnation: u64,
-    integrity: Integrity,
+    seal: Seal,
     publisher: zenoh::pubsub::Publisher<'static>,
     /// The newest version's encoded pieces; shared (not copied) with each put and query reply.
     latest: Arc<Mutex<Vec<ZBytes>>>,
@@ -348,8 +348,9 @@ pub struct WeightsBroadcaster {
 }
 
 impl WeightsBroadcaster {
-    /// `shared_memory`: [`ZenohConfig::shared_memory_in_use`] of the session's configuration.
-    pub async fn new(session: &zenoh::Session, keys: &Keys, integrity: Integrity, shared_memory: bool) -> anyhow::Result<WeightsBroadcaster> {
+    /// `seal`: a digest algorithm, or the run's key ([`Seal::of`]); `shared_memory`:
+    /// [`ZenohConfig::shared_memory_in_use`] of the session's configuration.
+    pub async fn new(session: &zenoh::Session, keys: &Keys, seal: impl Into<Seal>, shared_memory: bool) -> anyhow::Result<WeightsBroadcaster> {
         let publisher = session
             .declare_publisher(keys.weights())
             .congestion_control(CongestionControl::Block)
@@ -372,17 +373,14 @@ impl WeightsBroadcaster {
             .await
             .map_err(|e| anyhow::anyhow!("declare weights queryable: {e}"))?;
         let pool = shared_memory.then(std::sync::OnceLock::new);
-        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), integrity, publisher, latest, pool, _queryable: queryable })
+        Ok(WeightsBroadcaster { incarnation: crowdnav_proto::new_incarnation(), seal: seal.into(), publisher, latest, pool, _queryable: queryable })
     }
 
     /// Publishes `blob` as `version` (blocking on congestion rather than dropping pieces).
     /// Returns how it was cut: pieces, and how many were written to shared memory (same-host
     /// receivers that offer it get those as descriptors; everyone else gets the bytes).
     pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<Published> {
-        let pieces: Vec<WeightsChunk> = split_weights(version, blob, WEIGHT_CHUNK_BYTES, self.integrity)
-            .into_iter()
-            .map(|c| WeightsChunk { learner_incarnation: self.incarnation, ..c })
-            .collect();
+        let pieces: Vec<WeightsChunk> = seal_weights(version, self.incarnation, blob, WEIGHT_CHUNK_BYTES, &self.seal);
         let pool = self.pool.as_ref().and_then(|p| {
             p.get_or_init(|| SharedPool::new(SHARED_POOL_VERSIONS * pieces.iter().map(|c| c.encoded_len()).sum::<usize>())).as_ref()
         });
@@ -484,14 +482,23 @@ struct Sink {
     tx: tokio::sync::watch::Sender<Option<Weights>>,
     check: WeightsCheck,
     rejected: std::sync::atomic::AtomicU64,
+    /// The run's key: only versions sealed with it complete.
+    key: Option<ChunkKey>,
+}
+
+impl Sink {
+    fn assembler(&self) -> Mutex<WeightsAssembler> {
+        Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES).with_key(self.key.clone()))
+    }
 }
 
 impl WeightsListener {
-    pub async fn new(session: &zenoh::Session, keys: &Keys, check: WeightsCheck) -> anyhow::Result<WeightsListener> {
+    /// `key`: the run's shared key, when set; weights must then be sealed with it.
+    pub async fn new(session: &zenoh::Session, keys: &Keys, check: WeightsCheck, key: Option<ChunkKey>) -> anyhow::Result<WeightsListener> {
         let (tx, rx) = tokio::sync::watch::channel(None);
-        let sink = Arc::new(Sink { tx, check, rejected: Default::default() });
+        let sink = Arc::new(Sink { tx, check, rejected: Default::default(), key });
         let to = sink.clone();
-        let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
+        let assembler = sink.assembler();
         let subscriber = session
             .declare_subscriber(keys.weights())
             .callback(move |sample| offer(&to, &assembler, &sample.payload().to_bytes()))
@@ -500,7 +507,7 @@ impl WeightsListener {
         Ok(WeightsListener { _subscriber: subscriber, rx, sink })
     }
 
-    /// Whole versions refused by the check so far.
+    /// Chunks and versions refused so far (malformed, badly sealed, or failing the check).
     pub fn rejected(&self) -> u64 {
         self.sink.rejected.load(std::sync::atomic::Ordering::Relaxed)
     }
@@ -538,7 +545,7 @@ impl WeightsListener {
             .timeout(Duration::from_secs(5))
             .await
             .map_err(|e| anyhow::anyhow!("query weights/latest: {e}"))?;
-        let assembler = Mutex::new(WeightsAssembler::new(MAX_WEIGHTS_BYTES));
+        let assembler = self.sink.assembler();
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
                 offer(&self.sink, &assembler, &sample.payload().to_bytes());
@@ -572,7 +579,13 @@ fn offer(sink: &Sink, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
             });
         }
         Ok(None) => {}
-        Err(e) => tracing::warn!("dropped weights: {e}"),
+        Err(e) => {
+            let n = sink.rejected.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            // At the 1st, 2nd, 4th … refusal: a flood cannot flood the log.
+            if n.is_power_of_two() {
+                tracing::warn!("dropped weights: {e} ({n} refused so far)");
+            }
+        }
     }
 }
 
@@ -617,6 +630,7 @@ pub async fn chunk_subscriber(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crowdnav_proto::Integrity;
 
     #[test]
     fn the_tx_queue_reaches_zenoh_and_bad_values_name_the_field() {
@@ -647,7 +661,7 @@ mod tests {
             .background()
             .await
             .unwrap();
-        let listener = WeightsListener::new(&session, keys, Arc::new(|_| Ok(()))).await.unwrap();
+        let listener = WeightsListener::new(&session, keys, Arc::new(|_| Ok(())), None).await.unwrap();
         (session, listener, in_shm)
     }
 
@@ -677,7 +691,7 @@ mod tests {
         let broadcaster = WeightsBroadcaster::new(&learner, &keys, Integrity::Sha256, false).await.unwrap();
         let session = open(&ZenohConfig { connect: vec![format!("tcp/127.0.0.1:{port}")], shared_memory: false, ..Default::default() }).await.unwrap();
         let check: WeightsCheck = Arc::new(|b| if b.starts_with(b"GOOD") { Ok(()) } else { Err("invalid magic number".into()) });
-        let listener = WeightsListener::new(&session, &keys, check).await.unwrap();
+        let listener = WeightsListener::new(&session, &keys, check, None).await.unwrap();
         for _ in 0..100 {
             broadcaster.publish(0, b"GOOD v0").await.unwrap();
             tokio::time::sleep(Duration::from_millis(100)).await;
