@@ -384,6 +384,44 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
 }
 
 /// Kills a child that does not exit by itself within `grace`.
+/// An actor process of `crowdnav train` and its restarts.
+struct Supervised {
+    /// None once it has exited for good (cleanly, or out of restarts).
+    child: Option<Child>,
+    restarts: u32,
+    /// When a restart is due (it died; back-off running).
+    due: Option<Instant>,
+}
+
+impl Supervised {
+    /// Reaps the actor if it has exited, schedules its restart if it died (1 s, 2 s, 4 s … at
+    /// most 30 s, up to `limit` times) and restarts it when due. A clean exit (the learner said
+    /// stop) is final.
+    fn watch(&mut self, index: usize, limit: u32, spawn: impl FnOnce(u32) -> anyhow::Result<Child>) -> anyhow::Result<()> {
+        if let Some(child) = &mut self.child
+            && let Some(status) = child.try_wait()?
+        {
+            self.child = None;
+            if status.success() {
+                return Ok(());
+            }
+            if self.restarts >= limit {
+                tracing::error!("actor-{index} exited with {status}; not restarted ({} restarts, `actor.restart_limit` = {limit})", self.restarts);
+                return Ok(());
+            }
+            let wait = Duration::from_secs(1u64 << self.restarts.min(5)).min(Duration::from_secs(30));
+            tracing::warn!("actor-{index} exited with {status}; restarting it in {wait:?} ({} of {limit})", self.restarts + 1);
+            self.due = Some(Instant::now() + wait);
+        }
+        if self.due.is_some_and(|t| Instant::now() >= t) {
+            self.due = None;
+            self.restarts += 1;
+            self.child = Some(spawn(self.restarts)?);
+        }
+        Ok(())
+    }
+}
+
 fn reap(mut child: Child, name: &str, grace: Duration) {
     let t0 = Instant::now();
     loop {
@@ -436,10 +474,10 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let stop = install_stop_handler();
     let exe = std::env::current_exe()?;
     let connect = cfg.zenoh.listen[0].replace("0.0.0.0", "127.0.0.1");
-    let mut children = Vec::new();
-    for i in 0..cfg.run.actors {
+    let spawn = |i: usize, restart: u32| -> anyhow::Result<Child> {
         let id = format!("actor-{i}");
-        let log = std::fs::File::create(run_dir.join("logs").join(format!("{id}.log")))?;
+        let name = if restart == 0 { format!("{id}.log") } else { format!("{id}.restart-{restart}.log") };
+        let log = std::fs::File::create(run_dir.join("logs").join(name))?;
         let mut cmd = Command::new(&exe);
         if let Some(d) = data {
             cmd.arg("--data").arg(d);
@@ -452,18 +490,37 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
         die_with_parent(&mut cmd);
         let child = cmd.spawn().with_context(|| format!("cannot start {id}"))?;
         tracing::info!("started {id} (pid {})", child.id());
-        children.push((id, child));
-    }
+        Ok(child)
+    };
+    let mut actors = (0..cfg.run.actors).map(|i| Ok(Supervised { child: Some(spawn(i, 0)?), restarts: 0, due: None })).collect::<anyhow::Result<Vec<_>>>()?;
     let batch = cfg.run.actors * cfg.actor.envs;
-    let launch = Launch { run_dir: run_dir.clone(), steps: args.steps, resume: args.resume, batch_envs: batch, progress: !args.quiet, stop };
-    let result = learner_run(&cfg, resolved, launch);
-    for (id, child) in children {
+    let launch = Launch { run_dir: run_dir.clone(), steps: args.steps, resume: args.resume, batch_envs: batch, progress: !args.quiet, stop: stop.clone() };
+    // The learner runs on its own thread; this one (the actors' parent: `die_with_parent` binds
+    // them to it) watches them and restarts one that dies.
+    let result = std::thread::scope(|scope| {
+        let cfg = &cfg;
+        let learner = scope.spawn(move || learner_run(cfg, resolved, launch));
+        while !learner.is_finished() {
+            std::thread::sleep(Duration::from_millis(200));
+            if stop.load(Ordering::Relaxed) {
+                continue;
+            }
+            for (i, a) in actors.iter_mut().enumerate() {
+                if let Err(e) = a.watch(i, cfg.actor.restart_limit, |restart| spawn(i, restart)) {
+                    tracing::error!("actor-{i}: {e:#}");
+                }
+            }
+        }
+        learner.join().expect("the learner thread does not panic")
+    });
+    for (i, a) in actors.into_iter().enumerate() {
+        let Some(child) = a.child else { continue };
         // zenoh actors have been told to stop by the learner; gRPC has no such message.
         if grpc_actors {
             // SAFETY: signals a child of ours that has not been reaped yet.
             unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
         }
-        reap(child, &id, Duration::from_secs(10));
+        reap(child, &format!("actor-{i}"), Duration::from_secs(10));
     }
     let summary = result?;
     println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -37,7 +37,7 @@ fn logs(procs: &[&Proc]) -> String {
 #[test]
 fn a_killed_actor_is_replaced_and_training_goes_on() {
     let dir = temp_dir("kill-actor");
-    let cfg = config(&dir, "kill-actor", 2, "checkpoint_every = 100");
+    let cfg = config(&dir, "kill-actor", 2, "checkpoint_every = 100\nstall_warn_s = 1.5");
     let run = dir.join("run");
     let port = free_port();
     let mut l = learner(&cfg, &run, port, false, "learner.log");
@@ -47,9 +47,11 @@ fn a_killed_actor_is_replaced_and_training_goes_on() {
 
     a1.kill();
     let at_kill = last_version(&run);
-    // Without its second actor a sync-mode learner cannot complete a batch.
+    // Without its second actor a sync-mode learner cannot complete a batch, and says whom it
+    // misses.
     std::thread::sleep(Duration::from_secs(2));
     assert!(last_version(&run) <= at_kill + 1, "updates went on without actor-1");
+    wait_until(Duration::from_secs(20), "the stall warning", || l.log_text().contains("nothing queued from the known actor(s) [\"actor-1\"]"), || logs(&[&l, &a0, &a1]));
 
     // The restarted actor (same id, new incarnation) fetches the current weights and rejoins.
     let a1 = actor(&cfg, port, 1, "actor-1-restarted.log");
@@ -212,5 +214,23 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     let log = a0.log_text();
     assert!(log.contains("refused a control message") && log.contains("unsigned"), "{log}");
     assert!(log.contains("version 1000000: not sealed with the run's key"), "{log}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn train_restarts_a_killed_actor_and_training_goes_on() {
+    let dir = temp_dir("supervise");
+    let cfg = config(&dir, "supervise", 2, "checkpoint_every = 100");
+    let run = dir.join("run");
+    let train = Proc::start(&["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--quiet"], dir.join("train.log"));
+    wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&train]));
+    let pids = actor_pids(&train.log_text());
+    unsafe { libc::kill(pids[1], libc::SIGKILL) };
+    let at_kill = last_version(&run);
+    wait_until(LIMIT, "the restart", || actor_pids(&train.log_text()).len() == 3, || logs(&[&train]));
+    wait_until(LIMIT, "three more updates", || last_version(&run) >= at_kill + 3, || logs(&[&train]));
+    let log = train.log_text();
+    assert!(log.contains("actor-1 exited with signal: 9") && log.contains("restarting it in 1s (1 of 5)"), "{log}");
+    assert!(std::fs::read_to_string(run.join("logs/actor-1.restart-1.log")).unwrap().contains("got policy version"));
     std::fs::remove_dir_all(dir).ok();
 }

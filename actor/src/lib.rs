@@ -56,6 +56,9 @@ pub struct ActorSettings {
     pub grpc_token_file: Option<std::path::PathBuf>,
     /// With an `https://` learner_url: the PEM file of the CA that signed the learner's certificate.
     pub grpc_ca: Option<std::path::PathBuf>,
+    /// `crowdnav train` restarts an actor that dies (exits with an error or by a signal) up to
+    /// this many times over the run, waiting 1 s, 2 s, 4 s … (at most 30 s) first; 0: never.
+    pub restart_limit: u32,
 }
 
 impl Default for ActorSettings {
@@ -69,6 +72,7 @@ impl Default for ActorSettings {
             learner_url: None,
             grpc_token_file: None,
             grpc_ca: None,
+            restart_limit: 5,
         }
     }
 }

@@ -53,6 +53,9 @@ pub struct LearnerSettings {
     /// Where zenoh rollouts come from: `actors` (each actor's stream) or `replay` (what a
     /// standalone `crowdnav replay` service admitted, so the learner terminates one stream).
     pub rollouts_from: RolloutsFrom,
+    /// Say once, naming the silent actors, when no full batch has come for this many seconds
+    /// (a dead actor stalls a sync-mode run).
+    pub stall_warn_s: f64,
 }
 
 /// `[learner] rollouts_from`.
@@ -76,6 +79,7 @@ impl Default for LearnerSettings {
             grpc_tls_cert: None,
             grpc_tls_key: None,
             rollouts_from: RolloutsFrom::Actors,
+            stall_warn_s: 60.0,
         }
     }
 }
@@ -83,6 +87,7 @@ impl Default for LearnerSettings {
 impl LearnerSettings {
     /// Checks what can be checked without touching files, naming the field of a bad value.
     pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.stall_warn_s > 0.0, "config field `learner.stall_warn_s`: must be positive (seconds), got {}", self.stall_warn_s);
         self.grpc_addr()?;
         anyhow::ensure!(
             self.grpc_tls_cert.is_some() == self.grpc_tls_key.is_some(),
@@ -349,12 +354,26 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
 
     while counters.env_steps < r.total_env_steps && !r.stop.load(Ordering::Relaxed) {
         // Ingest until a full batch of the current version is there (or we are told to stop).
+        let (waiting, mut told) = (Instant::now(), false);
         let batch = loop {
             if let Some(b) = store.take_batch(r.batch_envs) {
                 break Some(b);
             }
             if r.stop.load(Ordering::Relaxed) {
                 break None;
+            }
+            if !told && waiting.elapsed().as_secs_f64() > r.settings.stall_warn_s {
+                told = true;
+                let queued = store.queued_actors();
+                let s = status.lock().expect("status lock");
+                let missing: Vec<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).filter(|a| !queued.contains(a)).collect();
+                tracing::warn!(
+                    "no full batch of version {} for {:.0} s ({} of {} env sequences queued, from {queued:?}); nothing queued from the known actor(s) {missing:?}: stopped or dead?",
+                    counters.version,
+                    waiting.elapsed().as_secs_f64(),
+                    store.envs_waiting(),
+                    r.batch_envs
+                );
             }
             ingest.next(&rt, Duration::from_millis(200), |source, bytes| {
                 let admitted = store.admit_bytes(source, bytes);

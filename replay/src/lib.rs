@@ -179,6 +179,11 @@ impl ReplayStore {
         self.queue.is_empty()
     }
 
+    /// The actors with a chunk waiting.
+    pub fn queued_actors(&self) -> std::collections::BTreeSet<&str> {
+        self.queue.iter().map(|r| r.actor_id.as_str()).collect()
+    }
+
     /// Envs (whole sequences) waiting.
     pub fn envs_waiting(&self) -> usize {
         self.queue.iter().map(|r| r.envs).sum()
