@@ -39,6 +39,12 @@ impl Config {
         cfg.zenoh.validate().with_context(|| origin.to_string())?;
         cfg.learner.validate().with_context(|| origin.to_string())?;
         cfg.actor.validate().with_context(|| origin.to_string())?;
+        anyhow::ensure!(
+            cfg.learner.max_chunk_bytes < cfg.zenoh.max_message_bytes,
+            "{origin}: config field `zenoh.max_message_bytes` ({}) must exceed `learner.max_chunk_bytes` ({}), or zenoh would refuse chunks the learner admits",
+            cfg.zenoh.max_message_bytes,
+            cfg.learner.max_chunk_bytes
+        );
         Ok(cfg)
     }
 }

@@ -116,6 +116,10 @@ fn bad_config_names_the_field_and_the_allowed_values() {
     std::fs::write(&bad, "[run]\nintegrity = \"md5\"\n").unwrap();
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "unknown variant `md5`, expected `sha256` or `blake3`");
     fails_with(&["bench", "ingest", "--integrity", "md5"], "allowed values: sha256, blake3");
+    std::fs::write(&bad, "[learner]\nmax_chunk_bytes = 100000000\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "`zenoh.max_message_bytes` (68157440) must exceed `learner.max_chunk_bytes`");
+    std::fs::write(&bad, "[learner]\nstall_warn_s = 0\n").unwrap();
+    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "learner.stall_warn_s");
     fails_with(&["eval", "--planner", "goal-seek", "--speed-fraction", "3"], "--speed-fraction");
     fails_with(&["eval", "--planner", "teleport"], "invalid value 'teleport'");
     std::fs::remove_dir_all(dir).ok();

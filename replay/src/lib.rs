@@ -69,6 +69,11 @@ pub struct BootstrapObs {
     pub visible: Vec<f32>,
 }
 
+/// (sender, reason) pairs whose first reject is logged; later ones are only counted.
+pub const MAX_LOGGED: usize = 256;
+/// Actors the store keeps sequence state for; an admissible chunk from one more is refused.
+pub const MAX_SENDERS: usize = 1024;
+
 /// How far a sender's clock (its incarnation is its start time) may run ahead of ours.
 pub const MAX_CLOCK_AHEAD_S: u64 = 60;
 
@@ -87,6 +92,8 @@ pub enum Reject {
     FromTheFuture { version: u64, current: u64 },
     #[error("incarnation {got} is older than {current}: a restarted actor's leftovers")]
     OldIncarnation { got: u64, current: u64 },
+    #[error("a new actor id, but {limit} actors are known already")]
+    TooManySenders { limit: usize },
     #[error("incarnation {got} lies more than {MAX_CLOCK_AHEAD_S} s ahead of this host's clock ({now}): forged, or a clock far off")]
     FutureIncarnation { got: u64, now: u64 },
     #[error("sequence {got} already seen (last {last})")]
@@ -106,6 +113,7 @@ impl Reject {
             Reject::FromTheFuture { .. } => "future_version",
             Reject::OldIncarnation { .. } => "old_incarnation",
             Reject::FutureIncarnation { .. } => "future_incarnation",
+            Reject::TooManySenders { .. } => "too_many_senders",
             Reject::Duplicate { .. } => "duplicate",
             Reject::Unauthenticated => "unauthenticated",
         }
@@ -205,8 +213,13 @@ impl ReplayStore {
             }
             Err(e) => {
                 *self.stats.rejected.entry(e.kind().to_string()).or_default() += 1;
-                if self.logged.insert((source.to_string(), e.kind())) {
+                // Once per sender and reason, for at most MAX_LOGGED pairs: a flood of messages
+                // on ever new keys is counted, not logged line by line, nor remembered.
+                if self.logged.len() < MAX_LOGGED && self.logged.insert((source.to_string(), e.kind())) {
                     tracing::warn!("rejected a rollout chunk from {source}: {e} (further `{}` rejects from it are counted, not logged)", e.kind());
+                    if self.logged.len() == MAX_LOGGED {
+                        tracing::warn!("{MAX_LOGGED} senders and reasons logged; rejects from any other sender are only counted from now on");
+                    }
                 }
                 Err(e)
             }
@@ -321,6 +334,9 @@ impl ReplayStore {
             return Err(Reject::FutureIncarnation { got: r.incarnation, now });
         }
         let known = self.senders.get(&r.actor_id).copied();
+        if known.is_none() && self.senders.len() >= MAX_SENDERS {
+            return Err(Reject::TooManySenders { limit: MAX_SENDERS });
+        }
         match known {
             Some(s) if r.incarnation < s.incarnation => Err(Reject::OldIncarnation { got: r.incarnation, current: s.incarnation }),
             Some(s) if r.incarnation == s.incarnation => match s.last_sequence {

@@ -212,3 +212,19 @@ fn batches_take_the_newest_version_first() {
     s.set_version(3);
     assert!(s.is_empty(), "the version-0 chunk aged out");
 }
+
+#[test]
+fn a_flood_from_ever_new_senders_is_counted_but_neither_logged_nor_remembered_without_bound() {
+    let mut s = ReplayStore::new(AdmissionConfig { max_policy_lag: 5, ..cfg() });
+    s.set_version(1);
+    for i in 0..3 * MAX_LOGGED {
+        assert!(s.admit_bytes(&format!("crowdnav/run/rollouts/x{i}"), b"junk").is_err());
+    }
+    assert_eq!(s.stats().rejected["malformed"], 3 * MAX_LOGGED as u64);
+    assert_eq!(s.logged.len(), MAX_LOGGED);
+    for i in 0..MAX_SENDERS + 5 {
+        let _ = admit(&mut s, &chunk(&format!("a{i}"), 1, 0, 1, 1));
+    }
+    assert_eq!(s.senders.len(), MAX_SENDERS);
+    assert_eq!(s.stats().rejected["too_many_senders"], 5);
+}

@@ -18,6 +18,11 @@ use crate::server::ServerCounters;
 
 pub use crate::pb::StatusSnapshot;
 
+/// Actors the status lists one by one.
+pub const MAX_ACTORS: usize = 256;
+/// The entry that counts the senders past [`MAX_ACTORS`].
+pub const OTHER_ACTORS: &str = "(other senders)";
+
 /// The learner's status, shared between its loop (writer) and the status service (reader).
 pub type SharedStatus = Arc<Mutex<StatusSnapshot>>;
 
@@ -37,7 +42,10 @@ impl StatusSnapshot {
         Arc::new(Mutex::new(StatusSnapshot { run: run.to_string(), updated_unix_ms: now_unix_ms(), ..Default::default() }))
     }
 
+    /// The entry of actor `id`; past [`MAX_ACTORS`] entries, new ids share one entry
+    /// ([`OTHER_ACTORS`]), so messages on ever new keys cannot grow the status without bound.
     fn actor(&mut self, id: &str) -> &mut ActorStatus {
+        let id = if self.actors.len() >= MAX_ACTORS && !self.actors.iter().any(|a| a.actor_id == id) { OTHER_ACTORS } else { id };
         let i = match self.actors.iter().position(|a| a.actor_id == id) {
             Some(i) => i,
             None => {
@@ -123,5 +131,19 @@ mod tests {
         assert_eq!(s.actors.len(), 2);
         assert_eq!((s.actors[0].accepted, s.actors[0].policy_version, s.actors[0].version_lag), (1, 4, 2));
         assert_eq!(s.actors[1].rejected.get("duplicate"), Some(&2));
+    }
+
+    #[test]
+    fn messages_on_ever_new_keys_share_one_entry_past_the_limit() {
+        let mut s = StatusSnapshot::default();
+        for i in 0..MAX_ACTORS + 100 {
+            s.record_admission(&format!("crowdnav/run/rollouts/x{i}"), &Err(Reject::Unauthenticated));
+        }
+        assert_eq!(s.actors.len(), MAX_ACTORS + 1);
+        let other = s.actors.iter().find(|a| a.actor_id == OTHER_ACTORS).unwrap();
+        assert_eq!(other.rejected.get("unauthenticated"), Some(&100));
+        // A known actor keeps its own entry.
+        s.record_admission("crowdnav/run/rollouts/x3", &Ok(()));
+        assert_eq!(s.actors[3].accepted, 1);
     }
 }

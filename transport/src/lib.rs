@@ -54,11 +54,24 @@ pub struct ZenohConfig {
     /// without limit (root, `CAP_IPC_LOCK`, or `LimitMEMLOCK=infinity`), since zenoh locks the
     /// pages of every pool it maps; elsewhere, and between hosts, weights go over the links.
     pub shared_memory: bool,
+    /// The largest message a session assembles (zenoh's default is 1 GiB): a bigger one is
+    /// refused by the link before it takes memory. It must hold the largest rollout chunk the
+    /// learner admits (`learner.max_chunk_bytes`, 64 MiB), so the default is that plus 1 MiB.
+    pub max_message_bytes: usize,
 }
 
 impl Default for ZenohConfig {
     fn default() -> Self {
-        ZenohConfig { mode: "peer".into(), listen: vec![], connect: vec![], multicast_scouting: false, config_file: None, tx_queue_batches: 16, shared_memory: true }
+        ZenohConfig {
+            mode: "peer".into(),
+            listen: vec![],
+            connect: vec![],
+            multicast_scouting: false,
+            config_file: None,
+            tx_queue_batches: 16,
+            shared_memory: true,
+            max_message_bytes: (64 << 20) + (1 << 20),
+        }
     }
 }
 
@@ -68,6 +81,11 @@ impl ZenohConfig {
             matches!(self.mode.as_str(), "peer" | "client" | "router"),
             "config field `zenoh.mode`: `{}`, allowed values: peer, client, router",
             self.mode
+        );
+        anyhow::ensure!(
+            self.max_message_bytes >= 1 << 20,
+            "config field `zenoh.max_message_bytes`: {} is below 1 MiB, less than a weights piece and its header",
+            self.max_message_bytes
         );
         anyhow::ensure!(
             (1..=16).contains(&self.tx_queue_batches),
@@ -124,6 +142,7 @@ impl ZenohConfig {
         }
         set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
         set(&mut c, "transport/link/tx/queue/size/data", self.tx_queue_batches.to_string())?;
+        set(&mut c, "transport/link/rx/max_message_size", self.max_message_bytes.to_string())?;
         set(&mut c, "transport/shared_memory/enabled", self.shared_memory_in_use().to_string())?;
         // zenoh's implicit optimisation would copy every large message (rollouts too) into a pool
         // per sender, which each receiver maps and locks, and (zenoh#2787 reports) keeps after the
@@ -638,6 +657,7 @@ mod tests {
         assert_eq!(c.get_json("transport/link/tx/queue/size/data").unwrap(), "16");
         let small = ZenohConfig { tx_queue_batches: 2, ..Default::default() }.to_zenoh().unwrap();
         assert_eq!(small.get_json("transport/link/tx/queue/size/data").unwrap(), "2");
+        assert_eq!(c.get_json("transport/link/rx/max_message_size").unwrap(), ((64 << 20) + (1 << 20)).to_string());
         for bad in [0, 17] {
             let err = ZenohConfig { tx_queue_batches: bad, ..Default::default() }.validate().unwrap_err().to_string();
             assert!(err.contains("zenoh.tx_queue_batches") && err.contains("1 to 16"), "{err}");
