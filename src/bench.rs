@@ -158,10 +158,7 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
                         format!("weights broadcast to {} ({} MB)", r.weights.receivers, r.weights.bytes / 1_000_000),
                         format!("median {:.1} ms, max {:.1} ms", r.weights.median_ms, r.weights.max_ms),
                     ],
-                    vec![
-                        "weights pieces in shared memory".into(),
-                        format!("{} of {} per version", r.weights.shared_pieces, r.weights.pieces),
-                    ],
+                    vec!["weights pieces in shared memory".into(), format!("{} of {} per version", r.weights.shared_pieces, r.weights.pieces)],
                     vec![
                         format!("{} of the blob / hashing floor", r.integrity.name()),
                         format!("{:.1} ms / {:.1} ms", r.weights.digest_ms, r.weights.hash_floor_ms),
@@ -264,10 +261,7 @@ fn bench_env(args: EnvArgs, data: Option<&Path>) -> anyhow::Result<()> {
             let row = |name: &str, m: &Measurement| {
                 vec![name.to_string(), m.threads.to_string(), m.envs.to_string(), m.steps.to_string(), format!("{:.0}", m.steps_per_s)]
             };
-            print_table(
-                &["measurement", "threads", "envs", "steps", "steps/s"],
-                &[row("single env", &report.single_env), row("vec env", &report.vec_env)],
-            );
+            print_table(&["measurement", "threads", "envs", "steps", "steps/s"], &[row("single env", &report.single_env), row("vec env", &report.vec_env)]);
             println!("speed-up {:.2}x on {} threads, observation width {}", report.speedup, threads, report.observation_width);
         }
     }
@@ -349,18 +343,9 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     if let Some(d) = data {
         cmd.arg("--data").arg(d);
     }
-    let out = cmd
-        .args(["train", "--quiet", "--config"])
-        .arg(&cfg_path)
-        .arg("--run-dir")
-        .arg(dir.join("run"))
-        .args(["--steps", &steps.to_string()])
-        .output()?;
+    let out = cmd.args(["train", "--quiet", "--config"]).arg(&cfg_path).arg("--run-dir").arg(dir.join("run")).args(["--steps", &steps.to_string()]).output()?;
     anyhow::ensure!(out.status.success(), "the benchmark run failed: {}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("run/metrics.jsonl"))?
-        .lines()
-        .map(serde_json::from_str)
-        .collect::<Result<_, _>>()?;
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("run/metrics.jsonl"))?.lines().map(serde_json::from_str).collect::<Result<_, _>>()?;
     let _ = std::fs::remove_dir_all(&dir);
     anyhow::ensure!(lines.len() >= 2, "the run made {} updates; need at least 2", lines.len());
     let f = |l: &serde_json::Value, k: &str| l[k].as_f64().unwrap_or(f64::NAN);

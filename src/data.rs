@@ -9,8 +9,7 @@ use crowdnav_env::data_dir::{self, HBS_FILE, HBS_SHA256};
 use sha2::{Digest, Sha256};
 
 /// The public address of the authors' copy of `hbs.csv` (MIT-licensed repository, branch main).
-pub const HBS_URL: &str =
-    "https://raw.githubusercontent.com/Golchoubian/UncertaintyAware_DRL_CrowdNav/main/ped_pred/Data/HBS/hbs.csv";
+pub const HBS_URL: &str = "https://raw.githubusercontent.com/Golchoubian/UncertaintyAware_DRL_CrowdNav/main/ped_pred/Data/HBS/hbs.csv";
 /// Larger than the real file (4.2 MB) with room to spare; a bigger answer is not the dataset.
 const MAX_BYTES: u64 = 64 << 20;
 

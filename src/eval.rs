@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::ValueEnum;
-use crowdnav_env::{CrowdEnv, Scenario, EnvConfig, EpisodeRecord, GoalSeek, HumanDriver, MetricOptions, Planner, PredictionMode, Summary, TrajectoryPredictor};
+use crowdnav_env::{CrowdEnv, EnvConfig, EpisodeRecord, GoalSeek, HumanDriver, MetricOptions, Planner, PredictionMode, Scenario, Summary, TrajectoryPredictor};
 use crowdnav_mpc::{MpcHandle, MpcVariant};
 use crowdnav_policy::TrainedPolicy;
 use crowdnav_predictor::{DropoutMode, PredictorOptions, PredictorSpec, Pretrained};
@@ -212,9 +212,7 @@ impl PlannerArgs {
     /// The `--dropout` mode; a policy defaults to the one it was trained with (so that it sees
     /// the forecasts it learned from).
     pub fn dropout(&self) -> DropoutMode {
-        self.dropout
-            .or_else(|| self.trained_policy().ok().flatten().and_then(|t| t.spec.predictor.map(|p| p.dropout)))
-            .unwrap_or(DropoutMode::On)
+        self.dropout.or_else(|| self.trained_policy().ok().flatten().and_then(|t| t.spec.predictor.map(|p| p.dropout))).unwrap_or(DropoutMode::On)
     }
 
     /// The trained predictor of `--prediction inferred` (None for the other modes).
@@ -356,10 +354,7 @@ pub fn print_summary(s: &Summary) {
         s.intrusion_speed_mps.paper(),
         format!("{:.2}±{:.2}", s.step_compute_time_s.mean * 1e3, s.step_compute_time_s.std * 1e3),
     ]];
-    print_table(
-        &["planner", "success", "collision", "timeout", "nav time s", "path m", "intrusion %", "min dist m", "speed m/s", "step ms"],
-        &rows,
-    );
+    print_table(&["planner", "success", "collision", "timeout", "nav time s", "path m", "intrusion %", "min dist m", "speed m/s", "step ms"], &rows);
     println!("{} episodes on the {} split", s.episodes, s.split);
     if !s.collision_cases.is_empty() {
         println!("collisions: {:?}", s.collision_cases);
@@ -394,4 +389,3 @@ pub(crate) fn write_episodes_csv(path: &Path, records: &[EpisodeRecord], dt: f64
     f.write_all(out.as_bytes())?;
     Ok(())
 }
-

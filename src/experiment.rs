@@ -351,7 +351,11 @@ fn run_all(args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let e = Experiment::load(&args.file)?;
     let wanted = |name: &str| args.only.is_empty() || args.only.iter().any(|o| o == name);
     for o in &args.only {
-        ensure!(e.runs.iter().any(|r| &r.name == o) || e.baselines.iter().any(|b| &b.name == o), "--only {o}: no run or baseline of that name in {}", args.file.display());
+        ensure!(
+            e.runs.iter().any(|r| &r.name == o) || e.baselines.iter().any(|b| &b.name == o),
+            "--only {o}: no run or baseline of that name in {}",
+            args.file.display()
+        );
     }
     let results = e.results_dir();
     for b in e.baselines.iter().filter(|b| wanted(&b.name)) {
@@ -389,7 +393,12 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
     let trained = |dir: &Path| crowdnav_checkpoint::list(&dir.join(crowdnav_checkpoint::DIR)).map(|l| l.last().map_or(0, |(_, m)| m.counters.env_steps));
     let before = trained(&dir)?;
     if before < steps {
-        tracing::info!("{} seed {seed}: training to {steps} env steps in {}{}", r.name, dir.display(), if before > 0 { format!(" (resuming at {before})") } else { String::new() });
+        tracing::info!(
+            "{} seed {seed}: training to {steps} env steps in {}{}",
+            r.name,
+            dir.display(),
+            if before > 0 { format!(" (resuming at {before})") } else { String::new() }
+        );
         let mut cmd = std::process::Command::new(std::env::current_exe()?);
         if let Some(d) = data {
             cmd.arg("--data").arg(d);
@@ -406,9 +415,15 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
     tracing::info!("{} seed {seed}: validating every checkpoint", r.name);
     validate::validate_run(&dir, SplitArg::Validation, |_, _| true, Format::Table, data)?;
     let rows = validate::read_rows(&dir)?;
-    let (chosen, smoothed) = validate::select(&rows, SplitArg::Validation.name()).ok_or_else(|| anyhow::anyhow!("{}: no validated checkpoint", dir.display()))?;
+    let (chosen, smoothed) =
+        validate::select(&rows, SplitArg::Validation.name()).ok_or_else(|| anyhow::anyhow!("{}: no validated checkpoint", dir.display()))?;
     let ckpt = crowdnav_checkpoint::root_of(&dir).join(crowdnav_checkpoint::dir_name(chosen.version));
-    tracing::info!("{} seed {seed}: chose v{} (validation success {:.3}, window mean {smoothed:.3}); evaluating it on the test split", r.name, chosen.version, chosen.success_rate);
+    tracing::info!(
+        "{} seed {seed}: chose v{} (validation success {:.3}, window mean {smoothed:.3}); evaluating it on the test split",
+        r.name,
+        chosen.version,
+        chosen.success_rate
+    );
     let summary = test_eval(&PlannerArgs::policy(&ckpt), out, data)?;
     // The small artefacts; the chosen model without its optimizer state.
     let policy = out.join("policy");
@@ -708,7 +723,17 @@ fn table_md(e: &Experiment, rows: &[TableRow]) -> String {
     for r in rows.iter().filter(|r| r.per_seed.iter().any(|p| !p["seed"].is_null())) {
         for p in &r.per_seed {
             let f = |k: &str| p[k].as_f64().map_or("–".into(), |v| format!("{v:.3}"));
-            s += &format!("| {} | {} | {} | {} | {} | {} | {} | {} |\n", r.label, p["seed"], p["version"], p["env_steps"], f("validation_success"), f("success"), f("collision"), f("timeout"));
+            s += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                r.label,
+                p["seed"],
+                p["version"],
+                p["env_steps"],
+                f("validation_success"),
+                f("success"),
+                f("collision"),
+                f("timeout")
+            );
         }
     }
     s
@@ -742,7 +767,13 @@ fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
             if !dir.join(TEST_FILE).is_file() {
                 continue;
             }
-            v.push(validate::read_rows(&dir)?.iter().filter(|row| row.split == "validation").map(|row| (row.env_steps as f64, row.success_rate)).collect::<Vec<_>>());
+            v.push(
+                validate::read_rows(&dir)?
+                    .iter()
+                    .filter(|row| row.split == "validation")
+                    .map(|row| (row.env_steps as f64, row.success_rate))
+                    .collect::<Vec<_>>(),
+            );
             let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
             let pts = text
                 .lines()
@@ -826,7 +857,8 @@ mod tests {
     #[test]
     fn the_committed_experiments_and_run_configs_load() {
         let files = |dir: &str| {
-            let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+            let mut v: Vec<PathBuf> =
+                std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
             v.sort();
             v
         };

@@ -34,9 +34,7 @@ pub fn print_table(header: &[&str], rows: &[Vec<String>]) {
 pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:32}] {pos}/{len} ({elapsed}, eta {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:32}] {pos}/{len} ({elapsed}, eta {eta})").expect("valid template").progress_chars("=> "),
     );
     bar.set_message(what.to_string());
     bar

@@ -95,12 +95,7 @@ pub(crate) fn panel(cv: &mut Canvas, rect: (f32, f32, f32, f32), title: &str, se
     }
     let mut lx = px0 as i32 + 10;
     for (name, xs, s, c) in series {
-        let pts: Vec<(f32, f32)> = xs
-            .iter()
-            .zip(s.iter())
-            .filter(|(_, y)| y.is_finite())
-            .map(|(&x, &y)| to_px(x, y))
-            .collect();
+        let pts: Vec<(f32, f32)> = xs.iter().zip(s.iter()).filter(|(_, y)| y.is_finite()).map(|(&x, &y)| to_px(x, y)).collect();
         cv.polyline(&pts, *c, 1.0, 2.0, None);
         if pts.len() == 1 {
             cv.fill_circle(pts[0], 3.0, *c, 1.0);
@@ -118,11 +113,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cv = Canvas { pm: Pixmap::new(W, H).expect("non-zero size"), k: 1.0 };
     cv.pm.fill(Color::WHITE);
     let (hw, hh) = (W as f32 / 2.0, H as f32 / 2.0);
-    let mut outcomes: Vec<Series> = vec![
-        ("success", &c.steps, &c.success, GOAL),
-        ("collision", &c.steps, &c.collision, ALERT),
-        ("timeout", &c.steps, &c.timeout, WARN),
-    ];
+    let mut outcomes: Vec<Series> =
+        vec![("success", &c.steps, &c.success, GOAL), ("collision", &c.steps, &c.collision, ALERT), ("timeout", &c.steps, &c.timeout, WARN)];
     if !val.is_empty() {
         outcomes.push(("validation success", &val_x, &val_success, INK));
     }

@@ -93,7 +93,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let rate = |r: &Rates| format!("{:.3} / {:.3} / {:.3}", r.success_rate, r.collision_rate, r.timeout_rate);
             let rows = records
                 .iter()
-                .map(|(n, r)| vec![n.to_string(), r.label.clone(), format!("{} of {:?}", r.seed, r.seeds), r.version.to_string(), rate(&r.validation), rate(&r.test)])
+                .map(|(n, r)| {
+                    vec![n.to_string(), r.label.clone(), format!("{} of {:?}", r.seed, r.seeds), r.version.to_string(), rate(&r.validation), rate(&r.test)]
+                })
                 .collect::<Vec<_>>();
             crate::output::print_table(&["name", "model", "seed", "version", "validation succ/coll/t-out", "test succ/coll/t-out"], &rows);
             let bytes: usize = SHIPPED.iter().map(Shipped::size).sum();
@@ -107,7 +109,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::{PlannerArgs, PlannerArg};
+    use crate::eval::{PlannerArg, PlannerArgs};
     use crate::scenarios::SplitArg;
 
     #[test]

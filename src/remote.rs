@@ -29,7 +29,9 @@ fn explain(e: anyhow::Error, opts: &ClientOptions) -> anyhow::Error {
     let code = e.chain().find_map(|c| c.downcast_ref::<tonic::Status>()).map(tonic::Status::code);
     match (code, opts.token.is_some()) {
         (Some(tonic::Code::Unauthenticated), false) => e.context(format!("the server requires a bearer token: pass --token-file FILE or set {TOKEN_ENV}")),
-        (Some(tonic::Code::Unauthenticated), true) => e.context(format!("the server refused the bearer token: check --token-file / ${TOKEN_ENV} against the server's")),
+        (Some(tonic::Code::Unauthenticated), true) => {
+            e.context(format!("the server refused the bearer token: check --token-file / ${TOKEN_ENV} against the server's"))
+        }
         (Some(tonic::Code::Unimplemented), _) => {
             e.context("the server does not offer this service (`crowdnav checkpoints` serves checkpoints only; a learner's `grpc_listen` serves them all)")
         }

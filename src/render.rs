@@ -97,28 +97,14 @@ pub fn run(mut args: Args, data: Option<&Path>) -> anyhow::Result<()> {
             }
             let png = render(&episode, &layout, step).encode_png().context("PNG encoding failed")?;
             write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
-            println!(
-                "wrote {} (step {step} of {}, {}×{} px, {})",
-                out.display(),
-                episode.last_step(),
-                layout.width,
-                layout.height,
-                episode.outcome
-            );
+            println!("wrote {} (step {step} of {}, {}×{} px, {})", out.display(), episode.last_step(), layout.width, layout.height, episode.outcome);
         }
         OutKind::Gif => {
             let t0 = std::time::Instant::now();
             let bar = progress(episode.frames.len() as u64, "frames");
             let n = write_atomic(&out, |f| write_gif(f, &episode, &layout, args.fps, || bar.inc(1)))?;
             bar.finish_and_clear();
-            println!(
-                "wrote {} ({n} frames, {}×{} px, {}) in {:.2} s",
-                out.display(),
-                layout.width,
-                layout.height,
-                episode.outcome,
-                t0.elapsed().as_secs_f64()
-            );
+            println!("wrote {} ({n} frames, {}×{} px, {}) in {:.2} s", out.display(), layout.width, layout.height, episode.outcome, t0.elapsed().as_secs_f64());
         }
     }
     Ok(())
@@ -370,9 +356,8 @@ fn snapshot(env: &CrowdEnv, intrusions: usize, ellipses: bool) -> Snapshot {
             PedSnap { pos: [s[0], s[1]], visible, trail: trail(&sc.pedestrians, i), forecast }
         })
         .collect();
-    let vehicles = (0..sc.vehicles.len())
-        .filter_map(|j| sc.vehicles.get(frame, j).map(|s| VehicleSnap { pos: [s[0], s[1]], trail: trail(&sc.vehicles, j) }))
-        .collect();
+    let vehicles =
+        (0..sc.vehicles.len()).filter_map(|j| sc.vehicles.get(frame, j).map(|s| VehicleSnap { pos: [s[0], s[1]], trail: trail(&sc.vehicles, j) })).collect();
     Snapshot {
         step: env.steps(),
         robot: Pose { x: r.px, y: r.py, theta: r.theta, speed: r.speed() },
@@ -522,13 +507,7 @@ impl Canvas {
 
     pub(crate) fn stroke_circle(&mut self, (x, y): (f32, f32), r: f32, c: Rgb, alpha: f32, width: f32, dash: Option<[f32; 2]>) {
         if let Some(path) = PathBuilder::from_circle(x, y, r.max(0.5)) {
-            self.pm.stroke_path(
-                &path,
-                &paint(c, alpha),
-                &stroke(width * self.k, dash.map(|d| d.map(|v| v * self.k))),
-                Transform::identity(),
-                None,
-            );
+            self.pm.stroke_path(&path, &paint(c, alpha), &stroke(width * self.k, dash.map(|d| d.map(|v| v * self.k))), Transform::identity(), None);
         }
     }
 
@@ -542,13 +521,7 @@ impl Canvas {
             pb.line_to(p.0, p.1);
         }
         if let Some(path) = pb.finish() {
-            self.pm.stroke_path(
-                &path,
-                &paint(c, alpha),
-                &stroke(width * self.k, dash.map(|d| d.map(|v| v * self.k))),
-                Transform::identity(),
-                None,
-            );
+            self.pm.stroke_path(&path, &paint(c, alpha), &stroke(width * self.k, dash.map(|d| d.map(|v| v * self.k))), Transform::identity(), None);
         }
     }
 
@@ -813,13 +786,7 @@ fn render(ep: &Episode, layout: &Layout, step: usize) -> Pixmap {
     }
     let st = v.px(ep.start);
     let h = 4.0 * k;
-    cv.polyline(
-        &[(st.0 - h, st.1 - h), (st.0 + h, st.1 - h), (st.0 + h, st.1 + h), (st.0 - h, st.1 + h), (st.0 - h, st.1 - h)],
-        AV,
-        1.0,
-        1.5,
-        None,
-    );
+    cv.polyline(&[(st.0 - h, st.1 - h), (st.0 + h, st.1 - h), (st.0 + h, st.1 + h), (st.0 - h, st.1 + h), (st.0 - h, st.1 - h)], AV, 1.0, 1.5, None);
     let rad = v.len(r.robot).max(4.0 * k);
     let dir = (f.robot.theta.cos(), -f.robot.theta.sin());
     cv.polyline(&[av, (av.0 + dir.0 * rad * 2.0, av.1 + dir.1 * rad * 2.0)], AV, 1.0, 2.0, None);
@@ -968,10 +935,7 @@ impl Quantizer {
 
 /// Writes every step as a GIF frame (`fps`; the last frame held 2 s). Returns the frame count.
 fn write_gif<W: Write>(w: W, ep: &Episode, layout: &Layout, fps: f64, mut tick: impl FnMut()) -> anyhow::Result<usize> {
-    let (width, height) = (
-        u16::try_from(layout.width).context("image too wide for a GIF")?,
-        u16::try_from(layout.height).context("image too tall for a GIF")?,
-    );
+    let (width, height) = (u16::try_from(layout.width).context("image too wide for a GIF")?, u16::try_from(layout.height).context("image too tall for a GIF")?);
     let mut q = Quantizer::new();
     let mut enc = gif::Encoder::new(w, width, height, &q.palette_bytes())?;
     enc.set_repeat(gif::Repeat::Infinite)?;

@@ -71,8 +71,7 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
         match args.format {
             Format::Json => println!("{}", serde_json::to_string_pretty(&set.excluded)?),
             Format::Table => {
-                let rows: Vec<Vec<String>> =
-                    set.excluded.iter().map(|e| vec![e.id.to_string(), e.vehicle_id.to_string(), e.reason.to_string()]).collect();
+                let rows: Vec<Vec<String>> = set.excluded.iter().map(|e| vec![e.id.to_string(), e.vehicle_id.to_string(), e.reason.to_string()]).collect();
                 print_table(&["id", "vehicle", "reason"], &rows);
             }
         }

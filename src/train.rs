@@ -101,12 +101,7 @@ fn shared_secret(run: &RunSettings) -> anyhow::Result<Option<Vec<u8>>> {
     let Some(path) = &run.hmac_key_file else { return Ok(None) };
     let key = std::fs::read(path).with_context(|| format!("config field `run.hmac_key_file`: cannot read {}", path.display()))?;
     let key = key.trim_ascii().to_vec();
-    anyhow::ensure!(
-        key.len() >= MIN_KEY_BYTES,
-        "config field `run.hmac_key_file`: {} holds {} bytes; use at least {MIN_KEY_BYTES}",
-        path.display(),
-        key.len()
-    );
+    anyhow::ensure!(key.len() >= MIN_KEY_BYTES, "config field `run.hmac_key_file`: {} holds {} bytes; use at least {MIN_KEY_BYTES}", path.display(), key.len());
     Ok(Some(key))
 }
 

@@ -5,18 +5,11 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn data_dir() -> PathBuf {
-    std::env::var_os("CROWDNAV_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+    std::env::var_os("CROWDNAV_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
 }
 
 fn crowdnav(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_crowdnav"))
-        .args(args)
-        .env("CROWDNAV_DATA_DIR", data_dir())
-        .env("CROWDNAV_LOG", "warn")
-        .output()
-        .expect("the binary runs")
+    Command::new(env!("CARGO_BIN_EXE_crowdnav")).args(args).env("CROWDNAV_DATA_DIR", data_dir()).env("CROWDNAV_LOG", "warn").output().expect("the binary runs")
 }
 
 fn ok_json(args: &[&str]) -> serde_json::Value {
@@ -117,7 +110,10 @@ fn bad_config_names_the_field_and_the_allowed_values() {
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "unknown variant `md5`, expected `sha256` or `blake3`");
     fails_with(&["bench", "ingest", "--integrity", "md5"], "allowed values: sha256, blake3");
     std::fs::write(&bad, "[learner]\nmax_chunk_bytes = 100000000\n").unwrap();
-    fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "`zenoh.max_message_bytes` (68157440) must exceed `learner.max_chunk_bytes`");
+    fails_with(
+        &["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()],
+        "`zenoh.max_message_bytes` (68157440) must exceed `learner.max_chunk_bytes`",
+    );
     std::fs::write(&bad, "[learner]\nstall_warn_s = 0\n").unwrap();
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "learner.stall_warn_s");
     fails_with(&["eval", "--planner", "goal-seek", "--speed-fraction", "3"], "--speed-fraction");
@@ -238,7 +234,12 @@ fn shared_memory_is_off_where_memory_locking_is_limited_and_weights_still_arrive
     let mut argv: Vec<&str> = if unsafe { libc::geteuid() } == 0 { vec!["setpriv", "--bounding-set=-ipc_lock", "--"] } else { vec![] };
     argv.extend(["prlimit", "--memlock=8388608:8388608", "--", bin]);
     argv.extend(bench);
-    let out = Command::new(argv[0]).args(&argv[1..]).env("CROWDNAV_DATA_DIR", data_dir()).env("CROWDNAV_LOG", "info").output().expect("setpriv and prlimit (util-linux) run");
+    let out = Command::new(argv[0])
+        .args(&argv[1..])
+        .env("CROWDNAV_DATA_DIR", data_dir())
+        .env("CROWDNAV_LOG", "info")
+        .output()
+        .expect("setpriv and prlimit (util-linux) run");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{argv:?}: {err}");
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -308,11 +309,8 @@ fn a_truncated_recording_is_refused_unless_a_different_file_is_asked_for() {
     std::fs::write(dir.join("hbs.csv"), cut).unwrap();
     let d = dir.to_str().unwrap();
     fails_with(&["--data", d, "scenarios"], "is not the published recording's");
-    let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
-        .args(["--data", d, "scenarios", "--format", "json"])
-        .env("CROWDNAV_OTHER_DATA", "1")
-        .output()
-        .unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_crowdnav")).args(["--data", d, "scenarios", "--format", "json"]).env("CROWDNAV_OTHER_DATA", "1").output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("loaded without its checksum") && err.contains("(the published recording gives 301)"), "{err}");

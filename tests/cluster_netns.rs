@@ -19,9 +19,7 @@ static ONE_CLUSTER: Mutex<()> = Mutex::new(());
 const HOSTS: [&str; 4] = ["router", "learner", "actor0", "actor1"];
 
 fn data_dir() -> PathBuf {
-    std::env::var_os("CROWDNAV_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+    std::env::var_os("CROWDNAV_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
 }
 
 fn ip(args: &[&str]) {
@@ -230,11 +228,7 @@ impl Cluster {
     }
 
     fn metrics(&self) -> Vec<serde_json::Value> {
-        std::fs::read_to_string(self.dir.join("run/metrics.jsonl"))
-            .unwrap_or_default()
-            .lines()
-            .filter_map(|l| serde_json::from_str(l).ok())
-            .collect()
+        std::fs::read_to_string(self.dir.join("run/metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
     }
 
     fn wait_for_updates(&self, n: usize, limit: Duration) {

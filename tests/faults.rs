@@ -51,7 +51,12 @@ fn a_killed_actor_is_replaced_and_training_goes_on() {
     // misses.
     std::thread::sleep(Duration::from_secs(2));
     assert!(last_version(&run) <= at_kill + 1, "updates went on without actor-1");
-    wait_until(Duration::from_secs(20), "the stall warning", || l.log_text().contains("nothing queued from the known actor(s) [\"actor-1\"]"), || logs(&[&l, &a0, &a1]));
+    wait_until(
+        Duration::from_secs(20),
+        "the stall warning",
+        || l.log_text().contains("nothing queued from the known actor(s) [\"actor-1\"]"),
+        || logs(&[&l, &a0, &a1]),
+    );
 
     // The restarted actor (same id, new incarnation) fetches the current weights and rejoins.
     let a1 = actor(&cfg, port, 1, "actor-1-restarted.log");

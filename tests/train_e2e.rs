@@ -45,8 +45,7 @@ fn two_actors_train_checkpoint_and_resume() {
     // Checkpoints at version 2 (every 2 updates) and at exit (3); `latest` names the newest.
     let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
     assert_eq!(latest.trim(), "00000003");
-    let manifest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/00000003/manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/00000003/manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["counters"]["version"], 3);
     assert_eq!(manifest["counters"]["env_steps"], 96);
     assert_eq!(manifest["network"], "fast");
@@ -96,11 +95,8 @@ fn two_actors_train_checkpoint_and_resume() {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     };
     validate();
-    let rows: Vec<serde_json::Value> = std::fs::read_to_string(run.join("validation.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows: Vec<serde_json::Value> =
+        std::fs::read_to_string(run.join("validation.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     // Checkpoints 2, 3, 4, 5: every second one by version order (2, 4) plus the newest.
     assert_eq!(rows.iter().map(|r| r["version"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 4, 5]);
     assert_eq!(rows[2]["env_steps"], 160);

@@ -158,7 +158,12 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
         if unless_stopped(&rt, &stopped, link.send(&bytes)).transpose()?.is_none() {
             break;
         }
-        tracing::debug!("{}: chunk {} of version {version} sent ({:.0} env steps/s)", a.actor_id, sequence - 1, env_steps as f64 / t_start.elapsed().as_secs_f64());
+        tracing::debug!(
+            "{}: chunk {} of version {version} sent ({:.0} env steps/s)",
+            a.actor_id,
+            sequence - 1,
+            env_steps as f64 / t_start.elapsed().as_secs_f64()
+        );
         // New weights are applied between chunks only; in sync mode the next chunk waits for them.
         // A restarted learner (another incarnation) is followed even to a lower version.
         let newer = |w: &Option<Weights>| {
@@ -180,7 +185,13 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
                     waited = Instant::now();
                 }
                 if since_sent.elapsed().as_secs_f64() > a.settings.resend_after_s {
-                    tracing::info!("{}: no version after {} for {:.0} s; sending chunk {} again", a.actor_id, held.version, a.settings.resend_after_s, sequence - 1);
+                    tracing::info!(
+                        "{}: no version after {} for {:.0} s; sending chunk {} again",
+                        a.actor_id,
+                        held.version,
+                        a.settings.resend_after_s,
+                        sequence - 1
+                    );
                     if unless_stopped(&rt, &stopped, link.send(&bytes)).transpose()?.is_none() {
                         return Ok(());
                     }
@@ -251,15 +262,7 @@ struct Chunk {
 }
 
 /// Collects one chunk (spec §6's rollout loop), carrying the GRU state and masks across chunks.
-fn collect(
-    venv: &mut VecEnv,
-    model: &PolicyNet,
-    device: &Device,
-    h: &mut Vec<f32>,
-    masks: &mut [f32],
-    rng: &mut ChaCha8Rng,
-    steps: usize,
-) -> Chunk {
+fn collect(venv: &mut VecEnv, model: &PolicyNet, device: &Device, h: &mut Vec<f32>, masks: &mut [f32], rng: &mut ChaCha8Rng, steps: usize) -> Chunk {
     let b = venv.len();
     let log_std: Vec<f32> = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
     let mut c = Chunk {

@@ -14,7 +14,10 @@ use crowdnav_transport::{ControlListener, Keys, LatestWeights, WeightsCheck, Wei
 pub enum LinkConfig {
     Zenoh(ZenohConfig),
     /// The learner's gRPC server (`[learner] grpc_listen`).
-    Grpc { url: String, opts: ClientOptions },
+    Grpc {
+        url: String,
+        opts: ClientOptions,
+    },
 }
 
 /// An open link: chunks out, the newest weights in (reassembled in the background).
@@ -40,7 +43,13 @@ impl Link {
     /// `check` refuses zenoh weights the actor cannot use (over gRPC the token and TLS stand
     /// between the actor and strangers); `key` (the run's shared key, when set) is the one the
     /// learner's weights and control messages must be sealed with.
-    pub(crate) async fn open(config: &LinkConfig, run: &str, actor_id: &str, check: WeightsCheck, key: Option<crowdnav_proto::ChunkKey>) -> anyhow::Result<Link> {
+    pub(crate) async fn open(
+        config: &LinkConfig,
+        run: &str,
+        actor_id: &str,
+        check: WeightsCheck,
+        key: Option<crowdnav_proto::ChunkKey>,
+    ) -> anyhow::Result<Link> {
         Ok(match config {
             LinkConfig::Zenoh(zenoh) => {
                 let keys = Keys::new(run)?;

@@ -83,11 +83,7 @@ pub fn write(run_dir: &Path, manifest_base: Manifest, model: &[u8], optimizer: &
     let tmp = begin(&root, &name)?;
     write_synced(&tmp.join(MODEL_FILE), model)?;
     write_synced(&tmp.join(OPTIMIZER_FILE), optimizer)?;
-    let manifest = Manifest {
-        files: vec![(MODEL_FILE.into(), hex(model)), (OPTIMIZER_FILE.into(), hex(optimizer))],
-        format: FORMAT,
-        ..manifest_base
-    };
+    let manifest = Manifest { files: vec![(MODEL_FILE.into(), hex(model)), (OPTIMIZER_FILE.into(), hex(optimizer))], format: FORMAT, ..manifest_base };
     write_synced(&tmp.join(MANIFEST_FILE), serde_json::to_string_pretty(&manifest)?.as_bytes())?;
     commit(&root, &tmp, &name)
 }
@@ -181,7 +177,8 @@ pub fn list(root: &Path) -> anyhow::Result<Vec<(PathBuf, Manifest)>> {
     for entry in entries {
         let path = entry?.path();
         let is_version = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
-        if is_version && path.is_dir()
+        if is_version
+            && path.is_dir()
             && let Ok((dir, manifest)) = read_manifest(&path)
         {
             out.push((dir, manifest));

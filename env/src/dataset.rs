@@ -63,9 +63,7 @@ impl fmt::Display for DataError {
 /// Set to `1` to load a recording other than the published `hbs.csv` (its sha256 unchecked).
 pub const OTHER_DATA_ENV: &str = "CROWDNAV_OTHER_DATA";
 
-const REQUIRED: [&str; 8] = [
-    "frame_id", "agent_id", "pos_x", "pos_y", "label", "timestamp", "vel_x", "vel_y",
-];
+const REQUIRED: [&str; 8] = ["frame_id", "agent_id", "pos_x", "pos_y", "label", "timestamp", "vel_x", "vel_y"];
 
 /// The whole recording, rows in file order.
 #[derive(Debug, Clone)]
@@ -79,11 +77,8 @@ impl Dataset {
     /// [`OTHER_DATA_ENV`] is `1`.
     pub fn load(path: impl AsRef<Path>) -> Result<Dataset, DataError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| DataError {
-            file: path.to_path_buf(),
-            line: None,
-            message: format!("cannot read the dataset: {e}"),
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| DataError { file: path.to_path_buf(), line: None, message: format!("cannot read the dataset: {e}") })?;
         let data = Self::parse(path, &text)?;
         // A copy cut at a line boundary parses, and silently gives other scenarios and splits.
         let sum: String = sha2::Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect();
@@ -108,9 +103,7 @@ impl Dataset {
         let names: Vec<&str> = header.split(',').map(|s| s.trim()).collect();
         let mut col = [0usize; REQUIRED.len()];
         for (slot, want) in col.iter_mut().zip(REQUIRED) {
-            *slot = names.iter().position(|n| *n == want).ok_or_else(|| {
-                err(Some(1), format!("missing column `{want}` (header is `{}`)", header.trim()))
-            })?;
+            *slot = names.iter().position(|n| *n == want).ok_or_else(|| err(Some(1), format!("missing column `{want}` (header is `{}`)", header.trim())))?;
         }
         let mut rows = Vec::with_capacity(text.len() / 96);
         let mut fields: Vec<&str> = Vec::with_capacity(names.len());
@@ -123,10 +116,7 @@ impl Dataset {
             fields.clear();
             fields.extend(line.split(','));
             if fields.len() != names.len() {
-                return Err(err(
-                    Some(line_no),
-                    format!("expected {} fields, found {}", names.len(), fields.len()),
-                ));
+                return Err(err(Some(line_no), format!("expected {} fields, found {}", names.len(), fields.len())));
             }
             let int = |k: usize| -> Result<u32, DataError> {
                 let s = fields[col[k]].trim();
@@ -136,9 +126,7 @@ impl Dataset {
                         Ok(v) if v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v) => Ok(v as u32),
                         _ => Err(()),
                     })
-                    .map_err(|_| {
-                        err(Some(line_no), format!("column `{}`: `{s}` is not a non-negative integer", REQUIRED[k]))
-                    })
+                    .map_err(|_| err(Some(line_no), format!("column `{}`: `{s}` is not a non-negative integer", REQUIRED[k])))
             };
             let num = |k: usize| -> Result<f32, DataError> {
                 let s = fields[col[k]].trim();
@@ -148,19 +136,9 @@ impl Dataset {
                 }
             };
             let label_text = fields[col[4]].trim();
-            let label = Label::parse(label_text).ok_or_else(|| {
-                err(Some(line_no), format!("column `label`: unknown label `{label_text}` (expected ped, car or bike)"))
-            })?;
-            rows.push(Row {
-                frame_id: int(0)?,
-                agent_id: int(1)?,
-                x: num(2)?,
-                y: num(3)?,
-                label,
-                timestamp: num(5)?,
-                vx: num(6)?,
-                vy: num(7)?,
-            });
+            let label = Label::parse(label_text)
+                .ok_or_else(|| err(Some(line_no), format!("column `label`: unknown label `{label_text}` (expected ped, car or bike)")))?;
+            rows.push(Row { frame_id: int(0)?, agent_id: int(1)?, x: num(2)?, y: num(3)?, label, timestamp: num(5)?, vx: num(6)?, vy: num(7)? });
         }
         if rows.is_empty() {
             return Err(err(None, "the file has a header but no data rows".into()));

@@ -90,15 +90,7 @@ pub struct EpisodeTracker {
 impl EpisodeTracker {
     /// Starts at the AV's reset position (`robot_node[0..2]`).
     pub fn new(scenario: usize, start: [f32; 2]) -> EpisodeTracker {
-        EpisodeTracker {
-            scenario,
-            last_pos: start,
-            steps: 0,
-            path: 0.0,
-            reward: 0.0,
-            intrusions: Vec::new(),
-            step_times: Vec::new(),
-        }
+        EpisodeTracker { scenario, last_pos: start, steps: 0, path: 0.0, reward: 0.0, intrusions: Vec::new(), step_times: Vec::new() }
     }
 
     /// Records a step that left the AV at `pos`; returns the record when the episode is over.

@@ -56,12 +56,7 @@ impl Planner for GoalSeek {
 
 /// Runs one episode of the scenario at `index` to its end. `on_step` sees the env after every
 /// step (for traces and renderings).
-pub fn run_episode(
-    env: &mut CrowdEnv,
-    planner: &mut dyn Planner,
-    index: usize,
-    mut on_step: impl FnMut(&CrowdEnv),
-) -> EpisodeRecord {
+pub fn run_episode(env: &mut CrowdEnv, planner: &mut dyn Planner, index: usize, mut on_step: impl FnMut(&CrowdEnv)) -> EpisodeRecord {
     env.reset(index);
     planner.reset(env);
     on_step(env);

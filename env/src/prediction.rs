@@ -69,12 +69,8 @@ impl TrajectoryPredictor for TruthPredictor {
             out.clear();
             let peds = &req.scenario.pedestrians;
             for &i in req.pedestrians {
-                let mut f = PedestrianForecast {
-                    pedestrian: i,
-                    mean: [Vector2::zeros(); HORIZON],
-                    cov: [Matrix2::identity(); HORIZON],
-                    available: [false; HORIZON],
-                };
+                let mut f =
+                    PedestrianForecast { pedestrian: i, mean: [Vector2::zeros(); HORIZON], cov: [Matrix2::identity(); HORIZON], available: [false; HORIZON] };
                 // The authors hold a vanished pedestrian at the previous horizon entry; when it is
                 // gone already at t+1 that entry is index −1, the still all-zero last step.
                 let mut held = if self.hold_current_position {

@@ -192,9 +192,10 @@ impl ScenarioSet {
         for rows in by_frame.values_mut() {
             rows.sort_by_key(|&k| data.rows[k].agent_id);
         }
-        let n_total = car_order.len().checked_sub(cfg.dropped_tail).ok_or_else(|| {
-            fail(format!("the dataset has {} cars, fewer than the {} dropped at its end", car_order.len(), cfg.dropped_tail))
-        })?;
+        let n_total = car_order
+            .len()
+            .checked_sub(cfg.dropped_tail)
+            .ok_or_else(|| fail(format!("the dataset has {} cars, fewer than the {} dropped at its end", car_order.len(), cfg.dropped_tail)))?;
         let n_train_total = (n_total as f64 * cfg.train_total_fraction) as usize;
         let n_val = (n_train_total as f64 * cfg.validation_fraction) as usize;
 
@@ -202,11 +203,7 @@ impl ScenarioSet {
         let mut excluded = Vec::new();
         for (id, &vehicle_id) in car_order.iter().enumerate() {
             if id >= n_total {
-                excluded.push(Excluded {
-                    id,
-                    vehicle_id,
-                    reason: "dropped: one of the last vehicles of the recording (incomplete trajectories)",
-                });
+                excluded.push(Excluded { id, vehicle_id, reason: "dropped: one of the last vehicles of the recording (incomplete trajectories)" });
                 continue;
             }
             if cfg.excluded.contains(&id) {

@@ -24,7 +24,10 @@ pub type Action = [f32; 2];
 pub enum StepInfo {
     Nothing,
     /// A personal-space intrusion: smallest surface distance and the AV speed at that step.
-    Danger { dmin: f32, speed: f32 },
+    Danger {
+        dmin: f32,
+        speed: f32,
+    },
     ReachGoal,
     Collision,
     CollisionVehicle,
@@ -135,10 +138,7 @@ pub fn unicycle_f32(s: &RobotState, v: f32, r: f32, dt: f32, eps: f32) -> RobotS
         (s.px + v * s.theta.cos() * dt, s.py + v * s.theta.sin() * dt)
     } else {
         let radius = v / (r / dt);
-        (
-            s.px - radius * s.theta.sin() + radius * (s.theta + r).sin(),
-            s.py + radius * s.theta.cos() - radius * (s.theta + r).cos(),
-        )
+        (s.px - radius * s.theta.sin() + radius * (s.theta + r).sin(), s.py + radius * s.theta.cos() - radius * (s.theta + r).cos())
     };
     let theta = ((s.theta as f64 + r as f64).rem_euclid(std::f64::consts::TAU)) as f32;
     RobotState { px, py, vx: v * theta.cos(), vy: v * theta.sin(), v, theta }
@@ -151,20 +151,10 @@ pub fn unicycle_f64(s: &RobotState, v: f32, r: f32, dt: f32, eps: f32) -> RobotS
         (s.px as f64 + v * th.cos() * dt, s.py as f64 + v * th.sin() * dt)
     } else {
         let radius = v / (r / dt);
-        (
-            s.px as f64 - radius * th.sin() + radius * (th + r).sin(),
-            s.py as f64 + radius * th.cos() - radius * (th + r).cos(),
-        )
+        (s.px as f64 - radius * th.sin() + radius * (th + r).sin(), s.py as f64 + radius * th.cos() - radius * (th + r).cos())
     };
     let theta = (th + r).rem_euclid(std::f64::consts::TAU);
-    RobotState {
-        px: px as f32,
-        py: py as f32,
-        vx: (v * theta.cos()) as f32,
-        vy: (v * theta.sin()) as f32,
-        v: v as f32,
-        theta: theta as f32,
-    }
+    RobotState { px: px as f32, py: py as f32, vx: (v * theta.cos()) as f32, vy: (v * theta.sin()) as f32, v: v as f32, theta: theta as f32 }
 }
 
 /// Wraps an angle to (−π, π].
@@ -207,9 +197,7 @@ impl CrowdEnv {
         let bad = |message: String| crate::config::ConfigError { field: "env.prediction".into(), message };
         let predictor: Option<Arc<dyn TrajectoryPredictor>> = match cfg.prediction {
             PredictionMode::None => None,
-            PredictionMode::Truth => {
-                Some(Arc::new(TruthPredictor { hold_current_position: cfg.fixes.truth_hold_current_position }))
-            }
+            PredictionMode::Truth => Some(Arc::new(TruthPredictor { hold_current_position: cfg.fixes.truth_hold_current_position })),
             PredictionMode::Inferred => {
                 let p = predictor.ok_or_else(|| bad("`inferred` needs a trained predictor, and none was given".into()))?;
                 if p.uncertainty_aware() != cfg.uncertainty_aware {
@@ -223,10 +211,10 @@ impl CrowdEnv {
                 Some(p)
             }
         };
-        let scenario = scenarios.first().cloned().ok_or_else(|| crate::config::ConfigError {
-            field: "scenarios".into(),
-            message: "the environment needs at least one scenario".into(),
-        })?;
+        let scenario = scenarios
+            .first()
+            .cloned()
+            .ok_or_else(|| crate::config::ConfigError { field: "scenarios".into(), message: "the environment needs at least one scenario".into() })?;
         let obs = Observation::new(&cfg);
         let mut env = CrowdEnv {
             scenarios,
@@ -375,11 +363,7 @@ impl CrowdEnv {
             let r = (rmax * action[1]).clamp(-rmax, rmax);
             let dt = cfg.time_step as f32;
             let eps = cfg.robot.straight_epsilon as f32;
-            let mut next = if cfg.fixes.float64_kinematics {
-                unicycle_f64(&self.robot, v, r, dt, eps)
-            } else {
-                unicycle_f32(&self.robot, v, r, dt, eps)
-            };
+            let mut next = if cfg.fixes.float64_kinematics { unicycle_f64(&self.robot, v, r, dt, eps) } else { unicycle_f32(&self.robot, v, r, dt, eps) };
             if cfg.fixes.wrap_rl_heading {
                 next.theta = wrap_to_pi(next.theta as f64) as f32;
             }
@@ -466,13 +450,7 @@ impl CrowdEnv {
             let t = (k + 1) as f32 * dt;
             *row = [self.robot.px + t * self.robot.vx, self.robot.py + t * self.robot.vy, self.robot.vx, self.robot.vy, cur[4] + t];
         }
-        PredictionRequest {
-            scenario: &self.scenario,
-            frame: self.frame,
-            robot_history: self.history,
-            robot_plan: plan,
-            pedestrians: &self.present,
-        }
+        PredictionRequest { scenario: &self.scenario, frame: self.frame, robot_history: self.history, robot_plan: plan, pedestrians: &self.present }
     }
 
     /// Phase two: builds the observation from the current state and `forecasts` (one per present
@@ -721,11 +699,10 @@ mod tests {
             let mut cfg = EnvConfig::default();
             cfg.fixes.progress_on_danger_steps = fix;
             // Pedestrian walks away fast after frame 6, so step 2 is clear.
-            let mut e = env(cfg, vec![crate::testkit::Track {
-                label: "ped",
-                id: 1,
-                rows: (0..40).map(|f| (f, if f <= 6 { 8.0 } else { 8.0 + 50.0 }, 0.0, 0.0, 0.0)).collect(),
-            }]);
+            let mut e = env(
+                cfg,
+                vec![crate::testkit::Track { label: "ped", id: 1, rows: (0..40).map(|f| (f, if f <= 6 { 8.0 } else { 8.0 + 50.0 }, 0.0, 0.0, 0.0)).collect() }],
+            );
             let d0 = e.distance_to_goal();
             assert!(matches!(e.step([2.0 / V, 0.0]).info, StepInfo::Danger { .. }));
             let d1 = e.distance_to_goal();
@@ -868,12 +845,7 @@ mod tests {
                         *c = nalgebra::Matrix2::new(self.0, 0.01 * j as f32, 0.01 * j as f32, self.0 * 2.0);
                     }
                     let off = k as f32 * 100.0; // only the first pedestrian is on the AV
-                    o.push(PedestrianForecast {
-                        pedestrian: i,
-                        mean: [Vector2::new(p[0] + off, p[1]); HORIZON],
-                        cov,
-                        available: [true; HORIZON],
-                    });
+                    o.push(PedestrianForecast { pedestrian: i, mean: [Vector2::new(p[0] + off, p[1]); HORIZON], cov, available: [true; HORIZON] });
                 }
             }
         }

@@ -111,7 +111,18 @@ impl VecEnv {
             let mut order: Vec<usize> = (0..scenarios.len()).collect();
             order.shuffle(&mut rng);
             let tracker = EpisodeTracker::new(0, [0.0; 2]);
-            slots.push(Slot { env, order, cursor: 0, rng, tracker, finishing: None, pending: None, result: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
+            slots.push(Slot {
+                env,
+                order,
+                cursor: 0,
+                rng,
+                tracker,
+                finishing: None,
+                pending: None,
+                result: None,
+                terminal_pos: [0.0; 2],
+                forecasts: Vec::new(),
+            });
         }
         let predictor = slots[0].env.predictor().cloned();
         let mut v = VecEnv { slots, predictor, pool, results: Vec::with_capacity(n) };

@@ -6,10 +6,7 @@ mod common;
 use std::sync::Arc;
 
 use common::Table;
-use crowdnav_env::{
-    CrowdEnv, EnvConfig, GoalSeek, HumanDriver, MetricOptions, Planner, Split, StepInfo, Summary, evaluate,
-    run_episode, scenario_list,
-};
+use crowdnav_env::{CrowdEnv, EnvConfig, GoalSeek, HumanDriver, MetricOptions, Planner, Split, StepInfo, Summary, evaluate, run_episode, scenario_list};
 
 fn human_env(split: Option<Split>) -> CrowdEnv {
     let cfg = EnvConfig { human_driver: true, ..EnvConfig::default() };

@@ -222,7 +222,14 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
 
 /// Times `weight_rounds` broadcasts of the `paper` network to `weight_receivers` sessions.
 /// `shared_memory`: whether the learner's session offers it.
-async fn broadcast(learner: &crowdnav_transport::zenoh::Session, shared_memory: bool, keys: &Keys, port: u16, b: &IngestBench, paper: &PolicyConfig) -> anyhow::Result<BroadcastReport> {
+async fn broadcast(
+    learner: &crowdnav_transport::zenoh::Session,
+    shared_memory: bool,
+    keys: &Keys,
+    port: u16,
+    b: &IngestBench,
+    paper: &PolicyConfig,
+) -> anyhow::Result<BroadcastReport> {
     let blob = crowdnav_policy::to_bytes(&paper.init(1, &burn::tensor::Device::flex()))?;
     let broadcaster = WeightsBroadcaster::new(learner, keys, b.integrity, shared_memory).await?;
     let mut receivers = Vec::new();

@@ -9,9 +9,9 @@
 //! (centred on θ_k) by w = π_θk/μ. Chunks of the current version take the sync path unchanged,
 //! so at zero lag an update is bit-for-bit the sync one.
 
+use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
-use burn::module::Module;
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, global_grad_norm_clip, log_prob, log_prob_slice};
 use crowdnav_replay::Rollout;
 use rand::SeedableRng;
@@ -479,8 +479,7 @@ impl Ppo {
         let out = self.model.forward_sequence(&obs, Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev), t1(masks));
         let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, self.model.log_std());
 
-        let (policy_loss, value_loss, ratio) =
-            losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
+        let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
         let entropy = crowdnav_policy::entropy(self.model.log_std());
         let loss = value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef);
 

@@ -104,9 +104,8 @@ impl LearnerSettings {
     /// The gRPC listen address, None when gRPC is off.
     fn grpc_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
         let Some(listen) = self.grpc_listen.as_deref().map(str::trim).filter(|l| !l.is_empty()) else { return Ok(None) };
-        let addr = listen
-            .parse()
-            .with_context(|| format!("config field `learner.grpc_listen`: `{listen}` is not an address like 127.0.0.1:7448 or 0.0.0.0:7448"))?;
+        let addr =
+            listen.parse().with_context(|| format!("config field `learner.grpc_listen`: `{listen}` is not an address like 127.0.0.1:7448 or 0.0.0.0:7448"))?;
         Ok(Some(addr))
     }
 
@@ -267,7 +266,8 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         );
         let model = crowdnav_policy::from_bytes(&r.spec.network, &c.model, &device)?;
         let mut ppo = Ppo::with_model(r.ppo.clone(), r.spec.network.clone(), model, r.seed.wrapping_add(c.manifest.counters.version), device.clone());
-        ppo.optim = ppo.optim.from_bytes(Bytes::from_bytes_vec(c.optimizer.clone())).map_err(|e| anyhow::anyhow!("optimizer state in {}: {e}", c.dir.display()))?;
+        ppo.optim =
+            ppo.optim.from_bytes(Bytes::from_bytes_vec(c.optimizer.clone())).map_err(|e| anyhow::anyhow!("optimizer state in {}: {e}", c.dir.display()))?;
         tracing::info!("resuming from {} (version {}, {} env steps)", c.dir.display(), c.manifest.counters.version, c.manifest.counters.env_steps);
         (ppo, c.manifest.counters)
     } else {
@@ -326,9 +326,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     let metrics_path = r.run_dir.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let bar = if r.progress { indicatif::ProgressBar::new(r.total_env_steps) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps ({per_sec}) {msg}").expect("template").progress_chars("=> "),
-    );
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps ({per_sec}) {msg}").expect("template").progress_chars("=> "));
     bar.set_position(counters.env_steps);
     let mut recent: VecDeque<EpisodeStats> = VecDeque::with_capacity(100);
     let mut last_checkpoint = None;
@@ -457,12 +455,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
         rt.block_on(server.shutdown())?;
     }
     let wall = start.elapsed().as_secs_f64();
-    let summary = RunSummary {
-        counters,
-        updates_this_run,
-        env_steps_per_s: (counters.env_steps - start_steps) as f64 / wall.max(1e-9),
-        last_checkpoint,
-    };
+    let summary = RunSummary { counters, updates_this_run, env_steps_per_s: (counters.env_steps - start_steps) as f64 / wall.max(1e-9), last_checkpoint };
     tracing::info!("learner done: {:?}", summary);
     rt.block_on(async { session.close().await.ok() });
     Ok(summary)

@@ -16,10 +16,8 @@ fn main() {
     if matches!(args.first().map(String::as_str), Some("test" | "validation" | "train")) {
         args.remove(0);
     }
-    let variants: Vec<MpcVariant> =
-        if args.is_empty() { MpcVariant::ALL.to_vec() } else { args.iter().map(|a| a.parse().expect("variant")).collect() };
-    let dir = data_dir::locate(None)
-        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data").into());
+    let variants: Vec<MpcVariant> = if args.is_empty() { MpcVariant::ALL.to_vec() } else { args.iter().map(|a| a.parse().expect("variant")).collect() };
+    let dir = data_dir::locate(None).unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data").into());
     let cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
     let set = load_scenarios(&dir.join(data_dir::HBS_FILE), &cfg).expect("dataset loads");
     let list = scenario_list(&set, Some(split));
@@ -28,8 +26,7 @@ fn main() {
         let mut planner = MpcPlanner::new(v, MpcConfig::default());
         let (report, records) = bench(&mut env, &mut planner, None);
         let summary = Summary::new(v.name(), split.name(), &records, cfg.time_step, MetricOptions::default());
-        let per_episode: Vec<(usize, usize)> =
-            planner.handle().episodes().iter().map(|e| (e.scenario, e.infeasible_steps)).collect();
+        let per_episode: Vec<(usize, usize)> = planner.handle().episodes().iter().map(|e| (e.scenario, e.infeasible_steps)).collect();
         println!("{}", serde_json::json!({ "variant": v.name(), "bench": report, "summary": summary }));
         eprintln!(
             "{:12} success {:.3} collision {:.3} timeout {:.3} | nav {} s path {} m intrusion {} % dist {} speed {} | infeasible {} (episodes with any: {}) restarts {} | median {:.2} ms p99 {:.2} ms max {:.1} ms mean {:.2} ms",

@@ -135,9 +135,7 @@ impl MpcPlanner {
         let goal = [g[0] as f64, g[1] as f64];
         let goal_scale = match self.cfg.goal_normaliser {
             GoalNormaliser::Current => ((px - goal[0]).powi(2) + (py - goal[1]).powi(2)).sqrt(),
-            GoalNormaliser::EpisodeStart => {
-                ((self.episode_start[0] - goal[0]).powi(2) + (self.episode_start[1] - goal[1]).powi(2)).sqrt()
-            }
+            GoalNormaliser::EpisodeStart => ((self.episode_start[0] - goal[0]).powi(2) + (self.episode_start[1] - goal[1]).powi(2)).sqrt(),
             GoalNormaliser::WorldOrigin => (goal[0].powi(2) + goal[1].powi(2)).sqrt(),
         };
         // Visibility as the env's observation (spec environment.md §8), without its row cap.
@@ -174,14 +172,7 @@ impl MpcPlanner {
             }
             pedestrians.push(p);
         }
-        Scene {
-            pose: [px, py, r.theta as f64],
-            goal,
-            goal_scale,
-            pedestrians,
-            previous_control: self.previous_control,
-            previous_slack: self.previous_slack,
-        }
+        Scene { pose: [px, py, r.theta as f64], goal, goal_scale, pedestrians, previous_control: self.previous_control, previous_slack: self.previous_slack }
     }
 
     /// Plans from `scene`: the applied control (v, ω) in physical units and the step's stats.
@@ -277,10 +268,7 @@ impl Planner for MpcPlanner {
         let ([v, omega], mut stats) = self.plan(&scene, &lim);
         stats.solve_time_s = t0.elapsed().as_secs_f64();
         let ec = env.config();
-        let action = [
-            (v / ec.robot.v_pref).clamp(-1.0, 1.0) as f32,
-            (omega * ec.time_step / ec.robot.max_heading_change).clamp(-1.0, 1.0) as f32,
-        ];
+        let action = [(v / ec.robot.v_pref).clamp(-1.0, 1.0) as f32, (omega * ec.time_step / ec.robot.max_heading_change).clamp(-1.0, 1.0) as f32];
         let mut sh = self.shared.lock();
         sh.planned_path.clone_from(&self.path);
         if sh.episodes.is_empty() {

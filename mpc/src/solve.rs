@@ -113,21 +113,9 @@ pub fn solve(problem: &Problem, guess: &[f64], settings: &SolverConfig) -> Solut
     };
     // The solver may hand back a non-finite point after a breakdown: fall back to the guess.
     let u = if u.iter().all(|x| x.is_finite()) { u } else { u0 };
-    let z: Vec<f64> = u
-        .iter()
-        .zip(&s.scale)
-        .zip(&problem.bounds)
-        .map(|((&u, sc), &(lo, hi))| (u * sc).clamp(lo, hi))
-        .collect();
+    let z: Vec<f64> = u.iter().zip(&s.scale).zip(&problem.bounds).map(|((&u, sc), &(lo, hi))| (u * sc).clamp(lo, hi)).collect();
     let mut g = vec![0.0; m];
     let cost = problem.evaluate(&z, None, Some((&mut g, None)));
     let max_violation = g.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    Solution {
-        feasible: max_violation <= settings.feasibility_tol,
-        z,
-        cost,
-        max_violation,
-        evaluations: s.evaluations.get(),
-        status,
-    }
+    Solution { feasible: max_violation <= settings.feasibility_tol, z, cost, max_violation, evaluations: s.evaluations.get(), status }
 }

@@ -50,14 +50,20 @@ fn main() {
         let act = time(50, || net.act(&obs, &h, &m, &dev));
         let gflop = cfg.flops_per_step(&[n; 16]) as f64 / 1e9;
         // The authors' way: all 60 slots through every layer.
-        let full = ObsBatch::new(obs.robot.clone(), {
-            let mut s = Vec::new();
-            for b in 0..16 {
-                s.extend_from_slice(&obs.spatial[b * obs.slots * width..(b + 1) * obs.slots * width]);
-                s.resize(s.len() + (60 - obs.slots) * width, PAD);
-            }
-            s
-        }, obs.detected.clone(), 60, width);
+        let full = ObsBatch::new(
+            obs.robot.clone(),
+            {
+                let mut s = Vec::new();
+                for b in 0..16 {
+                    s.extend_from_slice(&obs.spatial[b * obs.slots * width..(b + 1) * obs.slots * width]);
+                    s.resize(s.len() + (60 - obs.slots) * width, PAD);
+                }
+                s
+            },
+            obs.detected.clone(),
+            60,
+            width,
+        );
         let ht = Tensor::<2>::zeros([16, cfg.hidden], &dev);
         let mt = Tensor::<1>::ones([16], &dev);
         let dense = time(5, || net.forward_dense(&full, ht.clone(), mt.clone()).value.into_data());

@@ -42,13 +42,7 @@ pub fn orthogonal(rng: &mut InitRng, rows: usize, cols: usize, gain: f64) -> Vec
     for v in flat.iter_mut() {
         *v = rng.normal();
     }
-    let mut a: Vec<Vec<f64>> = (0..n)
-        .map(|j| {
-            (0..m)
-                .map(|i| if rows >= cols { flat[i * cols + j] } else { flat[j * cols + i] })
-                .collect()
-        })
-        .collect();
+    let mut a: Vec<Vec<f64>> = (0..n).map(|j| (0..m).map(|i| if rows >= cols { flat[i * cols + j] } else { flat[j * cols + i] }).collect()).collect();
     for j in 0..n {
         for _pass in 0..2 {
             for k in 0..j {

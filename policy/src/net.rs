@@ -445,13 +445,7 @@ impl PolicyNet {
 
     /// Embedding → S3 → MHA → S5 for the rows given (`pad`/`unpad` map rows to and from the
     /// `[B, S, ·]` attention layout). Returns h_i of the same rows.
-    fn pedestrian_features(
-        &self,
-        x: Tensor<2>,
-        pad: impl Fn(Tensor<2>) -> Tensor<3>,
-        unpad: impl Fn(Tensor<3>) -> Tensor<2>,
-        layout: &Layout,
-    ) -> Tensor<2> {
+    fn pedestrian_features(&self, x: Tensor<2>, pad: impl Fn(Tensor<2>) -> Tensor<3>, unpad: impl Fn(Tensor<3>) -> Tensor<2>, layout: &Layout) -> Tensor<2> {
         let e = relu(self.spatial_embed_2.forward(relu(self.spatial_embed_0.forward(x))));
         let mha = &self.multihead_attn;
         let q = pad(mha.query.forward(self.q_linear.forward(e.clone())));

@@ -48,7 +48,13 @@ fn padded_batch(detected: &[usize], width: usize, seed: u64) -> ObsBatch {
         let dummy = b == 0 && n == 1; // first env: nobody visible
         for j in 0..slots {
             for k in 0..width {
-                let v = if j >= n || dummy { 30.0 } else if width == 42 && (18..42).contains(&k) { rng.uniform(0.0, 2.0) } else { rng.uniform(-15.0, 15.0) };
+                let v = if j >= n || dummy {
+                    30.0
+                } else if width == 42 && (18..42).contains(&k) {
+                    rng.uniform(0.0, 2.0)
+                } else {
+                    rng.uniform(-15.0, 15.0)
+                };
                 spatial.push(v);
             }
         }
@@ -464,9 +470,8 @@ fn ego_frame_network_is_invariant_to_rotating_the_world() {
         ObsBatch::new(robot, spatial, vec![2], 3, 42)
     };
     let hidden = vec![0.0; 128];
-    let diff = |a: &ActOutput, b: &ActOutput| {
-        a.mean.iter().chain(&a.value).zip(b.mean.iter().chain(&b.value)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
-    };
+    let diff =
+        |a: &ActOutput, b: &ActOutput| a.mean.iter().chain(&a.value).zip(b.mean.iter().chain(&b.value)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     for (ego, invariant) in [(true, true), (false, false)] {
         let net = PolicyConfig::fast(42).with_input_frame(if ego { InputFrame::Ego } else { InputFrame::World }).init(5, &dev());
         let base = net.act(&scene(0.0), &hidden, &[1.0], &dev());

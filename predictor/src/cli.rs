@@ -172,18 +172,25 @@ pub fn run(cmd: PredictorCommand) -> anyhow::Result<()> {
 fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let dir = data_dir(a.data.as_deref())?;
     let set = WindowSet::load(&dir.join(crowdnav_env::data_dir::HBS_FILE))?;
-    tracing::info!(
-        "train windows: {} (validation {}, the authors' full train split {})",
-        set.train.len(),
-        set.validation.len(),
-        set.train_full.len()
-    );
-    let cfg = TrainConfig { loss: a.loss, epochs: a.epochs, batch: 10, lr: a.lr, lr_schedule: a.lr_schedule, lr_min: a.lr_min, optimizer: a.optimizer, init: a.init, dropout: !a.no_dropout, md_weight: a.md_weight, seed: a.seed, out: a.out, resume: a.resume };
+    tracing::info!("train windows: {} (validation {}, the authors' full train split {})", set.train.len(), set.validation.len(), set.train_full.len());
+    let cfg = TrainConfig {
+        loss: a.loss,
+        epochs: a.epochs,
+        batch: 10,
+        lr: a.lr,
+        lr_schedule: a.lr_schedule,
+        lr_min: a.lr_min,
+        optimizer: a.optimizer,
+        init: a.init,
+        dropout: !a.no_dropout,
+        md_weight: a.md_weight,
+        seed: a.seed,
+        out: a.out,
+        resume: a.resume,
+    };
     let n_batches = set.train.len() / cfg.batch;
     let bar = ProgressBar::new((cfg.epochs * n_batches) as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} batches  epoch {msg}").unwrap().progress_chars("=> "),
-    );
+    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} batches  epoch {msg}").unwrap().progress_chars("=> "));
     let history = crate::train::train(
         &set,
         &cfg,
@@ -277,7 +284,14 @@ fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&v)?);
         }
         Format::Table => {
-            println!("model {label}, dropout {:?}, split {:?}, {} windows, {} points, {} pass(es), {secs:.1}s", a.dropout, a.split, m.windows, m.points, a.samples.max(1));
+            println!(
+                "model {label}, dropout {:?}, split {:?}, {} windows, {} points, {} pass(es), {secs:.1}s",
+                a.dropout,
+                a.split,
+                m.windows,
+                m.points,
+                a.samples.max(1)
+            );
             println!("{:<22} {:>14} {:>14} {:>16} {:>8} {:>8} {:>8}", "", "ADE", "FDE", "NLL", "ΔESV1", "ΔESV2", "ΔESV3");
             let row = |name: &str, m: &Metrics| {
                 println!(

@@ -162,8 +162,7 @@ pub fn frame_list(data: &Dataset) -> Vec<FrameRec> {
 
 fn build_window(frames: &[FrameRec], s: usize) -> Option<Window> {
     let fr = &frames[s..s + SEQ];
-    let ped_ids: Vec<u32> =
-        fr[0].peds.iter().map(|a| a.id).filter(|id| fr[1..].iter().all(|f| f.peds.binary_search_by_key(id, |a| a.id).is_ok())).collect();
+    let ped_ids: Vec<u32> = fr[0].peds.iter().map(|a| a.id).filter(|id| fr[1..].iter().all(|f| f.peds.binary_search_by_key(id, |a| a.id).is_ok())).collect();
     if ped_ids.is_empty() {
         return None;
     }

@@ -195,12 +195,7 @@ pub fn write_forecasts(req: &PredictionRequest<'_>, preds: &[PedPrediction], out
 }
 
 pub fn forecast(ped: usize, p: &PedPrediction) -> PedestrianForecast {
-    let mut f = PedestrianForecast {
-        pedestrian: ped,
-        mean: [Vector2::zeros(); HORIZON],
-        cov: [Matrix2::identity(); HORIZON],
-        available: [true; HORIZON],
-    };
+    let mut f = PedestrianForecast { pedestrian: ped, mean: [Vector2::zeros(); HORIZON], cov: [Matrix2::identity(); HORIZON], available: [true; HORIZON] };
     for k in 0..HORIZON {
         f.mean[k] = Vector2::new(p.mu[k][0], p.mu[k][1]);
         let (sx, sy, r) = (p.sigma[k][0], p.sigma[k][1], p.rho[k]);
@@ -217,10 +212,6 @@ pub fn load_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &Predic
 }
 
 /// [`load_predictor`] as the simulator's trait object.
-pub fn load_trajectory_predictor(
-    name_or_path: &str,
-    data_dir: Option<&Path>,
-    opts: &PredictorOptions,
-) -> anyhow::Result<Arc<dyn TrajectoryPredictor>> {
+pub fn load_trajectory_predictor(name_or_path: &str, data_dir: Option<&Path>, opts: &PredictorOptions) -> anyhow::Result<Arc<dyn TrajectoryPredictor>> {
     Ok(load_predictor(name_or_path, data_dir, opts)? as Arc<dyn TrajectoryPredictor>)
 }

@@ -61,9 +61,8 @@ pub fn evaluate(net: &FastNet, windows: &[&Window], dropout: Dropout, samples: u
         let mut acc = Accum::default();
         for (wi, w) in windows.iter().enumerate() {
             let n = all[0][wi].len();
-            let pts: Vec<[Point; 6]> = (0..n)
-                .map(|i| std::array::from_fn(|k| mixture(&all.iter().map(|pass| points(&pass[wi][i])[k]).collect::<Vec<_>>())))
-                .collect();
+            let pts: Vec<[Point; 6]> =
+                (0..n).map(|i| std::array::from_fn(|k| mixture(&all.iter().map(|pass| points(&pass[wi][i])[k]).collect::<Vec<_>>()))).collect();
             acc.add_window(&truth(w), &pts);
         }
         acc.finish()

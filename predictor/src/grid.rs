@@ -167,10 +167,10 @@ mod tests {
         let p = [0.0, 0.0];
         let v = [1.0, 0.0];
         let others = [
-            [0.0, 0.0, 1.0, 0.0],    // the ego itself (skipped)
-            [10.0, 0.0, -1.0, 0.0],  // head-on, t = (10 − 0.7)/2 = 4.65 → 4.35
-            [6.0, 0.0, -1.0, 0.0],   // head-on, t = (6 − 0.7)/2 = 2.65 → 6.35 (wins sector 4)
-            [4.0, -4.0, 0.0, 1.0],   // crossing from the right, meets the ego at (4, 0): sector 2
+            [0.0, 0.0, 1.0, 0.0],   // the ego itself (skipped)
+            [10.0, 0.0, -1.0, 0.0], // head-on, t = (10 − 0.7)/2 = 4.65 → 4.35
+            [6.0, 0.0, -1.0, 0.0],  // head-on, t = (6 − 0.7)/2 = 2.65 → 6.35 (wins sector 4)
+            [4.0, -4.0, 0.0, 1.0],  // crossing from the right, meets the ego at (4, 0): sector 2
         ];
         let g = grid(p, v, &others, Some(0), PED, Inside::Skip);
         assert!((g[4] - 6.35).abs() < 1e-5, "{g:?}");

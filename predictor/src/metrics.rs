@@ -134,16 +134,7 @@ impl Accum {
         let fde = MeanStd::of(&self.fde_w);
         let points = self.nll.len();
         let desv = [0, 1, 2].map(|k| self.inside[k] as f64 / points.max(1) as f64 - ESV_Q[k]);
-        Metrics {
-            ade: ade.mean,
-            ade_std: ade.std,
-            fde: fde.mean,
-            fde_std: fde.std,
-            nll: MeanStd::of(&self.nll),
-            desv,
-            windows: self.ade_w.len(),
-            points,
-        }
+        Metrics { ade: ade.mean, ade_std: ade.std, fde: fde.mean, fde_std: fde.std, nll: MeanStd::of(&self.nll), desv, windows: self.ade_w.len(), points }
     }
 }
 

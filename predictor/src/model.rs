@@ -140,7 +140,12 @@ impl PcgModel {
             Linear { weight: t2(&wt, [d_in, d_out]), bias: Some(t1(b)) }
         };
         PcgModel {
-            cell: LstmCell { weight_ih: t2(&p.weight_ih, [GATES, X]), weight_hh: t2(&p.weight_hh, [GATES, HID]), bias_ih: t1(&p.bias_ih), bias_hh: t1(&p.bias_hh) },
+            cell: LstmCell {
+                weight_ih: t2(&p.weight_ih, [GATES, X]),
+                weight_hh: t2(&p.weight_hh, [GATES, HID]),
+                bias_ih: t1(&p.bias_ih),
+                bias_hh: t1(&p.bias_hh),
+            },
             input_embedding_layer: lin(&p.in_w, &p.in_b, INPUT, EMB),
             tensor_embedding_layer: lin(&p.ped_w, &p.ped_b, 8, EMB),
             tensor_embedding_layer_veh: lin(&p.veh_w, &p.veh_b, 8, EMB),

@@ -481,11 +481,7 @@ pub fn run_recorded(net: &FastNet, steps: &[Vec<RecordedInput>]) -> Vec<Vec<[f32
 }
 
 /// [`run_recorded`] with dropout masks `masks(step, row)` (bits per embedding, order e_pos, e_ped, e_veh).
-pub fn run_recorded_masked(
-    net: &FastNet,
-    steps: &[Vec<RecordedInput>],
-    masks: Option<&dyn Fn(usize, usize) -> [u64; 3]>,
-) -> Vec<Vec<[f32; OUT]>> {
+pub fn run_recorded_masked(net: &FastNet, steps: &[Vec<RecordedInput>], masks: Option<&dyn Fn(usize, usize) -> [u64; 3]>) -> Vec<Vec<[f32; OUT]>> {
     let n = steps.first().map_or(0, |s| s.len());
     let mut scratch = Scratch::default();
     let mut h = vec![0.0f32; n * HID];

@@ -24,11 +24,7 @@ impl PredictorSpec {
             return Ok(PredictorSpec::Pretrained(p));
         }
         let path = PathBuf::from(name_or_path);
-        anyhow::ensure!(
-            path.is_file(),
-            "predictor `{name_or_path}`: no such model; give one of {}, or a safetensors weights file",
-            Pretrained::names()
-        );
+        anyhow::ensure!(path.is_file(), "predictor `{name_or_path}`: no such model; give one of {}, or a safetensors weights file", Pretrained::names());
         Ok(PredictorSpec::File(path))
     }
 

@@ -140,8 +140,8 @@ struct State {
 pub struct Prepared {
     n: usize,
     obs_grid: Vec<([f32; 8], [f32; 8])>, // [s * n + i], s = 0..6
-    d_true: Vec<[f32; 2]>,                // [s * n + i], s = 0..11
-    target: Vec<[f32; 2]>,                // [s * n + i], s = 0..11
+    d_true: Vec<[f32; 2]>,               // [s * n + i], s = 0..11
+    target: Vec<[f32; 2]>,               // [s * n + i], s = 0..11
 }
 
 pub fn prepare(w: &Window) -> Prepared {
@@ -151,10 +151,7 @@ pub fn prepare(w: &Window) -> Prepared {
         let peds: Vec<[f32; 4]> = (0..n).map(|i| [w.p(s, i)[0], w.p(s, i)[1], w.v(s, i)[0], w.v(s, i)[1]]).collect();
         for i in 0..n {
             let (p, v) = (w.p(s, i), w.v(s, i));
-            obs_grid.push((
-                grid::grid(p, v, &peds, Some(i), grid::PED, Inside::Skip),
-                grid::grid(p, v, &w.vehicles[s], None, grid::VEH, Inside::Skip),
-            ));
+            obs_grid.push((grid::grid(p, v, &peds, Some(i), grid::PED, Inside::Skip), grid::grid(p, v, &w.vehicles[s], None, grid::VEH, Inside::Skip)));
         }
     }
     let mut d_true = Vec::with_capacity(STEPS * n);
@@ -271,7 +268,12 @@ pub fn batch_loss(model: &PcgModel, windows: &[&Window], prepared: &[&Prepared],
 }
 
 /// Trains; `on_batch(epoch, batch, n_batches, loss)` reports progress. Returns the epoch history.
-pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize, usize, usize, f64), mut on_epoch: impl FnMut(&EpochRecord, bool)) -> anyhow::Result<Vec<EpochRecord>> {
+pub fn train(
+    set: &WindowSet,
+    cfg: &TrainConfig,
+    mut on_batch: impl FnMut(usize, usize, usize, f64),
+    mut on_epoch: impl FnMut(&EpochRecord, bool),
+) -> anyhow::Result<Vec<EpochRecord>> {
     anyhow::ensure!(cfg.md_weight.is_finite() && cfg.md_weight >= 0.0, "--md-weight {}: must be a non-negative number", cfg.md_weight);
     let device = Device::default().autodiff();
     let train_windows = set.split(WindowSplit::Train);
@@ -322,7 +324,15 @@ pub fn train(set: &WindowSet, cfg: &TrainConfig, mut on_batch: impl FnMut(usize,
         let params = Params { trained_with_dropout: cfg.dropout, ..model.valid().to_params() };
         let net = FastNet::new(&params);
         let m = evaluate(&net, &val_windows, Dropout::On { seed: 0x7A1 }, 1, Inside::Skip).single;
-        let rec = EpochRecord { epoch, train_loss: sum / n_batches as f64, val_ade: m.ade, val_fde: m.fde, val_nll: m.nll.mean, seconds: t0.elapsed().as_secs_f64(), lr };
+        let rec = EpochRecord {
+            epoch,
+            train_loss: sum / n_batches as f64,
+            val_ade: m.ade,
+            val_fde: m.fde,
+            val_nll: m.nll.mean,
+            seconds: t0.elapsed().as_secs_f64(),
+            lr,
+        };
         let best = state.best_val_ade.is_none_or(|b| m.ade < b);
         if best {
             state.best_val_ade = Some(m.ade);

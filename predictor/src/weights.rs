@@ -217,9 +217,7 @@ impl Pretrained {
 
 /// Directory of our committed weights (the source of the compiled-in copies).
 pub fn own_weights_dir() -> PathBuf {
-    std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("weights"))
+    std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("weights"))
 }
 
 /// A `"true"`/`"false"` entry of a weight file's safetensors metadata.

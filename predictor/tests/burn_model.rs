@@ -59,10 +59,12 @@ fn fast_path_matches_the_burn_model() {
                 let gv: Vec<f32> = steps[s].iter().flat_map(|x| x.2).collect();
                 let masks = masked.then(|| {
                     [0, 1, 2].map(|l| {
-                        let v: Vec<f32> = (0..n).flat_map(|r| {
-                            let bits = maskfn(s, r)[l];
-                            (0..64).map(move |j| if (bits >> j) & 1 == 1 { 2.0 } else { 0.0 })
-                        }).collect();
+                        let v: Vec<f32> = (0..n)
+                            .flat_map(|r| {
+                                let bits = maskfn(s, r)[l];
+                                (0..64).map(move |j| if (bits >> j) & 1 == 1 { 2.0 } else { 0.0 })
+                            })
+                            .collect();
                         t2(v, n, 64, &dev)
                     })
                 });

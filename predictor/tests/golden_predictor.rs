@@ -23,9 +23,8 @@ fn golden_window(w: &serde_json::Value) -> Window {
             vel.push(vec2(&w["ped_vel"][fr][i]));
         }
     }
-    let vehicles = (0..12)
-        .map(|fr| w["vehicles"][fr].as_array().unwrap().iter().map(|v| [f(&v["x"]), f(&v["y"]), f(&v["vx"]), f(&v["vy"])]).collect())
-        .collect();
+    let vehicles =
+        (0..12).map(|fr| w["vehicles"][fr].as_array().unwrap().iter().map(|v| [f(&v["x"]), f(&v["y"]), f(&v["vx"]), f(&v["vy"])]).collect()).collect();
     Window { index: w["test_window_index"].as_u64().unwrap() as usize, start: 0, frame_ids: [0; 12], ped_ids: ids, pos, vel, vehicles }
 }
 

@@ -693,7 +693,13 @@ mod tests {
 
     #[test]
     fn signed_chunks_verify_and_tampering_is_detected() {
-        let c = RolloutChunk { actor_id: "a".into(), sequence: 3, rewards: Some(Tensor::from_f32(&[2], &[1.0, 2.0])), bootstrap_visible: Some(Tensor::from_f32(&[1], &[4.0])), ..Default::default() };
+        let c = RolloutChunk {
+            actor_id: "a".into(),
+            sequence: 3,
+            rewards: Some(Tensor::from_f32(&[2], &[1.0, 2.0])),
+            bootstrap_visible: Some(Tensor::from_f32(&[1], &[4.0])),
+            ..Default::default()
+        };
         for (key, other) in keys(b"key").into_iter().zip(keys(b"other key")) {
             let name = key.integrity().name();
             assert!(!verify_chunk(&c, &key), "{name}: unsigned");

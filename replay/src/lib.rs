@@ -248,10 +248,7 @@ impl ReplayStore {
         let slots = match spatial_dims.as_slice() {
             [tt, bb, s, d] if *tt == t && *bb == b && *d == self.cfg.spatial_width && (1..=self.cfg.max_slots).contains(s) => *s,
             other => {
-                return Err(Reject::Malformed(format!(
-                    "spatial shape {other:?}, expected [{t}, {b}, 1..={}, {}]",
-                    self.cfg.max_slots, self.cfg.spatial_width
-                )));
+                return Err(Reject::Malformed(format!("spatial shape {other:?}, expected [{t}, {b}, 1..={}, {}]", self.cfg.max_slots, self.cfg.spatial_width)));
             }
         };
         let d = self.cfg.spatial_width;

@@ -7,7 +7,17 @@ const D: usize = 2;
 const H: usize = 4;
 
 fn cfg() -> AdmissionConfig {
-    AdmissionConfig { steps: T, spatial_width: D, max_slots: 60, hidden: H, max_chunk_bytes: 1 << 20, max_policy_lag: 0, max_envs: 16, capacity: 4, chunk_key: None }
+    AdmissionConfig {
+        steps: T,
+        spatial_width: D,
+        max_slots: 60,
+        hidden: H,
+        max_chunk_bytes: 1 << 20,
+        max_policy_lag: 0,
+        max_envs: 16,
+        capacity: 4,
+        chunk_key: None,
+    }
 }
 
 fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -> RolloutChunk {

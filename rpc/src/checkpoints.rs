@@ -18,8 +18,7 @@ use crate::pb::checkpoint_piece::Piece;
 use crate::pb::checkpoint_service_client::CheckpointServiceClient;
 use crate::pb::checkpoint_service_server::CheckpointService;
 use crate::pb::{
-    CheckpointInfo, CheckpointPiece, FileChunk, FileDigest, GetCheckpointRequest, ListCheckpointsRequest, ListCheckpointsResponse,
-    WatchCheckpointsRequest,
+    CheckpointInfo, CheckpointPiece, FileChunk, FileDigest, GetCheckpointRequest, ListCheckpointsRequest, ListCheckpointsResponse, WatchCheckpointsRequest,
 };
 use crate::server::{Stop, stopped};
 
@@ -58,9 +57,7 @@ fn describe(dir: &Path, manifest: &Manifest) -> anyhow::Result<CheckpointInfo> {
 fn describe_each(found: Vec<(PathBuf, Manifest)>) -> Vec<CheckpointInfo> {
     found
         .into_iter()
-        .filter_map(|(dir, manifest)| {
-            describe(&dir, &manifest).map_err(|e| tracing::warn!("not serving checkpoint {}: {e:#}", dir.display())).ok()
-        })
+        .filter_map(|(dir, manifest)| describe(&dir, &manifest).map_err(|e| tracing::warn!("not serving checkpoint {}: {e:#}", dir.display())).ok())
         .collect()
 }
 
@@ -161,11 +158,8 @@ impl CheckpointService for CheckpointServer {
                 let (r, seen, only_latest) = (root.clone(), last, first && after.is_none());
                 // A version counts once `latest` has reached it: its directory is complete then.
                 let found = blocking(move || {
-                    let mut fresh: Vec<(PathBuf, Manifest)> = crowdnav_checkpoint::published(&r)?
-                        .checkpoints
-                        .into_iter()
-                        .filter(|(_, m)| seen.is_none_or(|s| m.counters.version > s))
-                        .collect();
+                    let mut fresh: Vec<(PathBuf, Manifest)> =
+                        crowdnav_checkpoint::published(&r)?.checkpoints.into_iter().filter(|(_, m)| seen.is_none_or(|s| m.counters.version > s)).collect();
                     if only_latest {
                         fresh = fresh.pop().into_iter().collect();
                     }
@@ -277,10 +271,19 @@ async fn receive(stream: &mut Streaming<CheckpointPiece>, header: &CheckpointInf
         drop(file);
         // Hash what is on disk: exactly the bytes `load` will read.
         let on_disk = tokio::fs::read(dir.join(&want.name)).await?;
-        anyhow::ensure!(crowdnav_checkpoint::hex(&on_disk) == want.sha256, "{}: sha256 does not match the manifest's (damaged on the server or in transit)", want.name);
+        anyhow::ensure!(
+            crowdnav_checkpoint::hex(&on_disk) == want.sha256,
+            "{}: sha256 does not match the manifest's (damaged on the server or in transit)",
+            want.name
+        );
     }
     let (_, manifest) = crowdnav_checkpoint::read_manifest(dir)?;
-    anyhow::ensure!(manifest.counters.version == header.version, "the manifest is of version {}, the header says {}", manifest.counters.version, header.version);
+    anyhow::ensure!(
+        manifest.counters.version == header.version,
+        "the manifest is of version {}, the header says {}",
+        manifest.counters.version,
+        header.version
+    );
     for (name, sha256) in &manifest.files {
         let listed = header.files.iter().any(|f| &f.name == name && &f.sha256 == sha256);
         anyhow::ensure!(listed, "{name}: the manifest and the header disagree");

@@ -27,9 +27,9 @@ pub mod pb {
 }
 
 pub use checkpoints::{list, pull, watch};
+pub use conn::{Backoff, ClientOptions, ServerTls, read_token_file};
 /// The byte buffer rollout chunks travel in (`Bytes::from(chunk.encode_to_vec())`).
 pub use prost::bytes::Bytes;
-pub use conn::{Backoff, ClientOptions, ServerTls, read_token_file};
 pub use rollouts::{RolloutItem, RolloutReceiver, RolloutSender, RolloutSink, SendError, rollout_channel};
 pub use server::{ServerConfig, ServerCounters, ServerHandle, Services, spawn};
 pub use status::{SharedStatus, StatusSnapshot, fetch_status};

@@ -163,9 +163,8 @@ pub async fn spawn(services: Services, config: ServerConfig) -> anyhow::Result<S
     let incoming = TcpIncoming::bind(config.listen).with_context(|| format!("cannot listen on {}", config.listen))?.with_nodelay(Some(true));
     let addr = incoming.local_addr()?;
     let mut shutdown = stop.clone();
-    let task = tokio::spawn(async move {
-        router.serve_with_incoming_shutdown(incoming, async move { stopped(&mut shutdown).await }).await.context("gRPC server")
-    });
+    let task =
+        tokio::spawn(async move { router.serve_with_incoming_shutdown(incoming, async move { stopped(&mut shutdown).await }).await.context("gRPC server") });
     tracing::info!("gRPC server on {addr} ({}): {}", if config.tls.is_some() { "TLS" } else { "plaintext" }, serving.join(", "));
     Ok(ServerHandle { addr, tls: config.tls.is_some(), stop: stop_tx, task, counters })
 }

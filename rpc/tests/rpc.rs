@@ -10,9 +10,9 @@ use crowdnav_rpc::pb::rollout_service_client::RolloutServiceClient;
 use crowdnav_rpc::{Backoff, ClientOptions, SendError, ServerConfig, ServerHandle, ServerTls, Services, StatusSnapshot};
 use prost::bytes::Bytes;
 use tonic::Code;
+use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 
 const WAIT: Duration = Duration::from_secs(10);
 

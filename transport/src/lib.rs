@@ -8,8 +8,8 @@
 /// The zenoh the sessions are of, for callers that name its types.
 pub use zenoh;
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -87,14 +87,9 @@ impl ZenohConfig {
             "config field `zenoh.max_message_bytes`: {} is below 1 MiB, less than a weights piece and its header",
             self.max_message_bytes
         );
-        anyhow::ensure!(
-            (1..=16).contains(&self.tx_queue_batches),
-            "config field `zenoh.tx_queue_batches`: {}, allowed values: 1 to 16",
-            self.tx_queue_batches
-        );
+        anyhow::ensure!((1..=16).contains(&self.tx_queue_batches), "config field `zenoh.tx_queue_batches`: {}, allowed values: 1 to 16", self.tx_queue_batches);
         for e in self.listen.iter().chain(&self.connect) {
-            e.parse::<zenoh::config::EndPoint>()
-                .map_err(|err| anyhow::anyhow!("config field `zenoh.listen/connect`: bad endpoint `{e}`: {err}"))?;
+            e.parse::<zenoh::config::EndPoint>().map_err(|err| anyhow::anyhow!("config field `zenoh.listen/connect`: bad endpoint `{e}`: {err}"))?;
             // Without the link compiled in, zenoh would only say the protocol is unsupported.
             anyhow::ensure!(
                 cfg!(feature = "tls") || !e.starts_with("tls/"),
@@ -124,13 +119,11 @@ impl ZenohConfig {
     fn to_zenoh(&self) -> anyhow::Result<zenoh::Config> {
         self.validate()?;
         let mut c = match &self.config_file {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| anyhow::anyhow!("config field `zenoh.config_file`: {}: {e}", path.display()))?,
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| anyhow::anyhow!("config field `zenoh.config_file`: {}: {e}", path.display()))?,
             None => zenoh::Config::default(),
         };
-        let set = |c: &mut zenoh::Config, key: &str, value: String| {
-            c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
-        };
+        let set =
+            |c: &mut zenoh::Config, key: &str, value: String| c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"));
         set(&mut c, "mode", serde_json::to_string(&self.mode)?)?;
         // Empty lists replace zenoh's defaults (a peer would listen on every interface) unless a
         // config file supplies the endpoints.
@@ -238,11 +231,8 @@ impl Router {
         let replies = self.session.get(&key).timeout(Duration::from_secs(2)).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
         let reply = replies.recv().map_err(|e| anyhow::anyhow!("no answer from {key}: {e}"))?;
         let sample = reply.result().map_err(|e| anyhow::anyhow!("{key} answered with an error: {e:?}"))?;
-        let json: serde_json::Value =
-            serde_json::from_slice(&sample.payload().to_bytes()).with_context(|| format!("{key} is not JSON"))?;
-        let strings = |v: &serde_json::Value| -> Vec<String> {
-            v.as_array().into_iter().flatten().filter_map(|s| s.as_str().map(str::to_string)).collect()
-        };
+        let json: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes()).with_context(|| format!("{key} is not JSON"))?;
+        let strings = |v: &serde_json::Value| -> Vec<String> { v.as_array().into_iter().flatten().filter_map(|s| s.as_str().map(str::to_string)).collect() };
         let mut sessions: Vec<RemoteSession> = json["sessions"]
             .as_array()
             .into_iter()
@@ -271,10 +261,7 @@ pub struct Keys {
 impl Keys {
     /// `run` becomes one key-expression chunk, so it may not contain `/`, `*`, `$`, `?` or `#`.
     pub fn new(run: &str) -> anyhow::Result<Keys> {
-        anyhow::ensure!(
-            !run.is_empty() && !run.contains(['/', '*', '$', '?', '#']),
-            "run name `{run}`: must be non-empty without / * $ ? #"
-        );
+        anyhow::ensure!(!run.is_empty() && !run.contains(['/', '*', '$', '?', '#']), "run name `{run}`: must be non-empty without / * $ ? #");
         Ok(Keys { run: run.to_string() })
     }
     pub fn rollouts(&self, actor: &str) -> String {
@@ -400,9 +387,10 @@ impl WeightsBroadcaster {
     /// receivers that offer it get those as descriptors; everyone else gets the bytes).
     pub async fn publish(&self, version: u64, blob: &[u8]) -> anyhow::Result<Published> {
         let pieces: Vec<WeightsChunk> = seal_weights(version, self.incarnation, blob, WEIGHT_CHUNK_BYTES, &self.seal);
-        let pool = self.pool.as_ref().and_then(|p| {
-            p.get_or_init(|| SharedPool::new(SHARED_POOL_VERSIONS * pieces.iter().map(|c| c.encoded_len()).sum::<usize>())).as_ref()
-        });
+        let pool = self
+            .pool
+            .as_ref()
+            .and_then(|p| p.get_or_init(|| SharedPool::new(SHARED_POOL_VERSIONS * pieces.iter().map(|c| c.encoded_len()).sum::<usize>())).as_ref());
         let mut shared = 0;
         let chunks: Vec<ZBytes> = pieces
             .iter()
@@ -639,11 +627,7 @@ pub async fn chunk_subscriber(
     key_expr: String,
     capacity: usize,
 ) -> anyhow::Result<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>> {
-    session
-        .declare_subscriber(key_expr)
-        .with(zenoh::handlers::FifoChannel::new(capacity))
-        .await
-        .map_err(|e| anyhow::anyhow!("declare rollout subscriber: {e}"))
+    session.declare_subscriber(key_expr).with(zenoh::handlers::FifoChannel::new(capacity)).await.map_err(|e| anyhow::anyhow!("declare rollout subscriber: {e}"))
 }
 
 #[cfg(test)]
@@ -675,12 +659,7 @@ mod tests {
         let session = open(&cfg).await.unwrap();
         let in_shm = Arc::new(Mutex::new(Vec::new()));
         let seen = in_shm.clone();
-        session
-            .declare_subscriber(keys.weights())
-            .callback(move |s| seen.lock().unwrap().push(is_shm(s.payload())))
-            .background()
-            .await
-            .unwrap();
+        session.declare_subscriber(keys.weights()).callback(move |s| seen.lock().unwrap().push(is_shm(s.payload()))).background().await.unwrap();
         let listener = WeightsListener::new(&session, keys, Arc::new(|_| Ok(())), None).await.unwrap();
         (session, listener, in_shm)
     }

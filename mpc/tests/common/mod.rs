@@ -5,10 +5,7 @@
 
 use std::sync::Arc;
 
-use crowdnav_env::{
-    CrowdEnv, EnvConfig, HORIZON, PedestrianForecast, PredictionMode, PredictionRequest, Scenario,
-    TrajectoryPredictor,
-};
+use crowdnav_env::{CrowdEnv, EnvConfig, HORIZON, PedestrianForecast, PredictionMode, PredictionRequest, Scenario, TrajectoryPredictor};
 use crowdnav_mpc::{MpcConfig, MpcPlanner, MpcVariant};
 use nalgebra::{Matrix2, Vector2};
 
@@ -67,12 +64,8 @@ impl TrajectoryPredictor for ConstantVelocity {
             out.clear();
             for &i in req.pedestrians {
                 let s = req.scenario.pedestrians.get(req.frame, i).expect("present");
-                let mut f = PedestrianForecast {
-                    pedestrian: i,
-                    mean: [Vector2::zeros(); HORIZON],
-                    cov: [Matrix2::identity(); HORIZON],
-                    available: [true; HORIZON],
-                };
+                let mut f =
+                    PedestrianForecast { pedestrian: i, mean: [Vector2::zeros(); HORIZON], cov: [Matrix2::identity(); HORIZON], available: [true; HORIZON] };
                 for k in 0..HORIZON {
                     let t = 0.5 * (k + 1) as f32;
                     f.mean[k] = Vector2::new(s[0] + s[2] * t, s[1] + s[3] * t);
