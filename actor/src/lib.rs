@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use crowdnav_env::{EnvConfig, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
+use crowdnav_env::{EnvConfig, ROBOT_WIDTH, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
 use crowdnav_transport::Weights;
@@ -341,7 +341,7 @@ impl Chunk {
             policy_version: version,
             steps: t as u32,
             envs: b as u32,
-            robot: Some(Tensor::from_f32(&[t, b, 9], &robot)),
+            robot: Some(Tensor::from_f32(&[t, b, ROBOT_WIDTH], &robot)),
             spatial: Some(Tensor::from_f32(&[t, b, slots, d], &spatial)),
             visible: Some(Tensor::from_f32(&[t, b], &visible)),
             actions: Some(Tensor::from_f32(&[t, b, 2], &self.actions)),
@@ -354,7 +354,7 @@ impl Chunk {
             hidden: Some(Tensor::from_f32(&[b, hidden], &self.hidden0)),
             episodes: self.episodes,
             mac: Default::default(),
-            bootstrap_robot: boot.as_ref().map(|(r, _, _)| Tensor::from_f32(&[b, 9], r)),
+            bootstrap_robot: boot.as_ref().map(|(r, _, _)| Tensor::from_f32(&[b, ROBOT_WIDTH], r)),
             bootstrap_spatial: boot.as_ref().map(|(_, s, _)| Tensor::from_f32(&[b, slots, d], s)),
             bootstrap_visible: boot.as_ref().map(|(_, _, v)| Tensor::from_f32(&[b], v)),
         }

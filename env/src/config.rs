@@ -192,11 +192,7 @@ pub struct ConfigError {
 impl EnvConfig {
     /// Features per pedestrian row of the observation: 2, 14 or 42 (spec §10).
     pub fn features_per_pedestrian(&self) -> usize {
-        match (self.prediction, self.uncertainty_aware) {
-            (PredictionMode::None, _) => 2,
-            (_, false) => 2 * (crate::HORIZON + 1),
-            (_, true) => 6 * (crate::HORIZON + 1),
-        }
+        crate::ObsLayout::of(self).width()
     }
 
     /// The danger-penalty form actually used (resolves `auto` as the authors' env files do).

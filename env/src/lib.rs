@@ -7,6 +7,7 @@
 pub mod config;
 pub mod data_dir;
 pub mod dataset;
+pub mod layout;
 pub mod metrics;
 pub mod planner;
 pub mod prediction;
@@ -23,6 +24,7 @@ pub const HORIZON: usize = 6;
 
 pub use config::{ConfigError, EnvConfig, PredictionMode};
 pub use dataset::{DataError, Dataset};
+pub use layout::{ObsLayout, ROBOT_WIDTH};
 pub use metrics::{EpisodeRecord, MeanStd, MetricOptions, Outcome, Summary};
 pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
 pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};

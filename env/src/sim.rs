@@ -11,6 +11,7 @@ use std::sync::Arc;
 use nalgebra::Vector2;
 
 use crate::config::{EnvConfig, PredictionMode};
+use crate::layout::ObsLayout;
 use crate::prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};
 use crate::scenario::{AgentState, Scenario};
 use crate::{HISTORY, HORIZON};
@@ -517,6 +518,7 @@ impl CrowdEnv {
     fn fill_pedestrian_rows(&mut self) {
         let cfg = &self.cfg;
         let width = self.obs.width;
+        let layout = ObsLayout::of(cfg);
         let pad = cfg.padding_value as f32;
         let half_fov = cfg.robot.fov / 2.0;
         let (px, py) = (self.robot.px, self.robot.py);
@@ -551,25 +553,22 @@ impl CrowdEnv {
             out[0] = s[0] - px;
             out[1] = s[1] - py;
             self.obs.visible_mask[row] = true;
-            if width == 2 {
+            if layout == ObsLayout::Offset {
                 continue;
             }
             let f = &self.forecasts[n];
             debug_assert_eq!(f.pedestrian, i);
-            if width == 2 * (HORIZON + 1) {
+            for k in 0..HORIZON {
+                let m = layout.mean(k);
+                out[m] = f.mean[k].x - px;
+                out[m + 1] = f.mean[k].y - py;
+            }
+            if layout == ObsLayout::UncertaintyAware {
+                let identity = layout.covariances()[0];
+                out[identity..identity + 4].copy_from_slice(&[1.0, 0.0, 0.0, 1.0]);
                 for k in 0..HORIZON {
-                    out[2 + 2 * k] = f.mean[k].x - px;
-                    out[3 + 2 * k] = f.mean[k].y - py;
-                }
-            } else {
-                // UAW layout (§10.3): current offset, dummy identity, 12 means, 24 covariances.
-                out[2..6].copy_from_slice(&[1.0, 0.0, 0.0, 1.0]);
-                for k in 0..HORIZON {
-                    out[6 + 2 * k] = f.mean[k].x - px;
-                    out[7 + 2 * k] = f.mean[k].y - py;
-                    let c = &f.cov[k];
-                    let base = 6 + 2 * HORIZON + 4 * k;
-                    out[base..base + 4].copy_from_slice(&[c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]]);
+                    let (c, at) = (&f.cov[k], layout.cov(k));
+                    out[at..at + 4].copy_from_slice(&[c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]]);
                 }
             }
         }

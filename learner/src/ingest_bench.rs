@@ -88,7 +88,7 @@ fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
         policy_version: 0,
         steps: t as u32,
         envs: n as u32,
-        robot: Some(ramp(&[t, n, 9])),
+        robot: Some(ramp(&[t, n, crowdnav_env::ROBOT_WIDTH])),
         spatial: Some(ramp(&[t, n, s, d])),
         visible: Some(f(&[t, n], s as f32)),
         actions: Some(ramp(&[t, n, 2])),
@@ -101,7 +101,7 @@ fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
         hidden: Some(ramp(&[n, hidden])),
         episodes: vec![],
         mac: Default::default(),
-        bootstrap_robot: Some(ramp(&[n, 9])),
+        bootstrap_robot: Some(ramp(&[n, crowdnav_env::ROBOT_WIDTH])),
         bootstrap_spatial: Some(ramp(&[n, s, d])),
         bootstrap_visible: Some(f(&[n], s as f32)),
     }

@@ -12,6 +12,7 @@
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
+use crowdnav_env::ROBOT_WIDTH;
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, global_grad_norm_clip, log_prob, log_prob_slice};
 use crowdnav_replay::Rollout;
 use rand::SeedableRng;
@@ -447,7 +448,7 @@ impl Ppo {
         let slots = group.iter().map(|s| s.r.slots).max().unwrap_or(1);
         // Time-major rows t·G + g, as the network expects.
         let rows = t_len * g;
-        let (mut robot, mut spatial, mut detected) = (Vec::with_capacity(rows * 9), Vec::with_capacity(rows * slots * d), Vec::with_capacity(rows));
+        let (mut robot, mut spatial, mut detected) = (Vec::with_capacity(rows * ROBOT_WIDTH), Vec::with_capacity(rows * slots * d), Vec::with_capacity(rows));
         let (mut masks, mut actions, mut old_logp, mut old_v, mut ret, mut adv) =
             (vec![0.0; rows], vec![0.0; rows * 2], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows]);
         let mut weights = group.iter().any(|s| s.weights.is_some()).then(|| vec![1.0f32; rows]);
@@ -456,7 +457,7 @@ impl Ppo {
                 let (r, e) = (s.r, s.env);
                 let at = t * r.envs + e;
                 let row = t * g + k;
-                robot.extend_from_slice(&r.robot[at * 9..at * 9 + 9]);
+                robot.extend_from_slice(&r.robot[at * ROBOT_WIDTH..(at + 1) * ROBOT_WIDTH]);
                 let base = at * r.slots * d;
                 spatial.extend_from_slice(&r.spatial[base..base + r.slots * d]);
                 spatial.resize(spatial.len() + (slots - r.slots) * d, PAD);

@@ -172,7 +172,7 @@ impl PolicyConfig {
     /// MACs per env independent of pedestrians: robot embedding, A1, G1, G2, GRU, G4, heads.
     fn per_env_macs(&self) -> u64 {
         let (h, g, m) = (self.hidden, self.gru_input(), self.mlp);
-        (9 * self.robot_embed
+        (crowdnav_env::ROBOT_WIDTH * self.robot_embed
             + self.robot_embed * self.rh_attn_dim
             + self.robot_embed * self.gru_embed
             + self.human_feat * self.gru_embed

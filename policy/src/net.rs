@@ -16,6 +16,8 @@ use burn::prelude::*;
 use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use crowdnav_env::{ObsLayout, ROBOT_WIDTH};
+
 use crate::config::{InputFrame, PolicyConfig};
 use crate::init::{InitRng, LinearInit, linear, orthogonal, param1, param2, uniform};
 use crate::obs::{ObsBatch, PAD};
@@ -134,7 +136,7 @@ pub struct PolicyNet {
 /// v_pref, |g−p|/10]` (see [`InputFrame::GoalRelative`]).
 pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
     robot
-        .chunks_exact(9)
+        .chunks_exact(ROBOT_WIDTH)
         .flat_map(|u| {
             let [vx, vy, px, py, r, gx, gy, v_pref, theta] = u.try_into().expect("rows of 9");
             let (dx, dy) = (gx - px, gy - py);
@@ -151,21 +153,17 @@ pub fn goal_relative(robot: &[f32]) -> Vec<f32> {
 pub fn ego_frame(obs: &ObsBatch) -> ObsBatch {
     let mut out = obs.clone();
     let (w, s) = (obs.width, obs.slots);
-    // Where the (x, y) offsets and the 2×2 covariances start in a row.
-    let (offsets, covs): (Vec<usize>, Vec<usize>) = if w == 42 {
-        ([0].into_iter().chain((6..18).step_by(2)).collect(), [2].into_iter().chain((18..42).step_by(4)).collect())
-    } else {
-        ((0..w).step_by(2).collect(), Vec::new())
-    };
-    for (b, u) in obs.robot.chunks_exact(9).enumerate() {
-        let [vx, vy, px, py, r, gx, gy, v_pref, theta] = u.try_into().expect("rows of 9");
+    let layout = ObsLayout::of_width(w).expect("a batch has one of the env's layouts");
+    let (offsets, covs) = (layout.offsets(), layout.covariances());
+    for (b, u) in obs.robot.chunks_exact(ROBOT_WIDTH).enumerate() {
+        let [vx, vy, px, py, r, gx, gy, v_pref, theta] = u.try_into().expect("robot rows");
         let (c, sn) = (theta.cos(), theta.sin());
         let rot = |x: f32, y: f32| (c * x + sn * y, -sn * x + c * y);
         let (v_fwd, v_lat) = rot(vx, vy);
         let (g_fwd, g_lat) = rot(gx - px, gy - py);
         let dist = (g_fwd * g_fwd + g_lat * g_lat).sqrt();
         let (cb, sb) = if dist > 0.0 { (g_fwd / dist, g_lat / dist) } else { (1.0, 0.0) };
-        out.robot[b * 9..(b + 1) * 9].copy_from_slice(&[v_fwd, v_lat, g_fwd, g_lat, r, cb, sb, v_pref, dist / 10.0]);
+        out.robot[b * ROBOT_WIDTH..(b + 1) * ROBOT_WIDTH].copy_from_slice(&[v_fwd, v_lat, g_fwd, g_lat, r, cb, sb, v_pref, dist / 10.0]);
         for row in out.spatial[b * s * w..(b + 1) * s * w].chunks_exact_mut(w) {
             if row[0] == PAD {
                 continue;
@@ -412,7 +410,7 @@ impl PolicyNet {
         };
         let b = obs.batch;
         let robot = if self.input_frame == InputFrame::GoalRelative { goal_relative(&obs.robot) } else { obs.robot.clone() };
-        let r = relu(self.robot_linear.forward(tensor2(robot, [b, 9], device)));
+        let r = relu(self.robot_linear.forward(tensor2(robot, [b, ROBOT_WIDTH], device)));
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);
         let (s, d) = (obs.slots, obs.width);

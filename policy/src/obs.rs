@@ -1,7 +1,7 @@
 //! Observation → network-input batching (spec §2). Plain f32 buffers, so actors can fill them
 //! without touching burn and the learner can rebuild them from rollout tensors.
 
-use crowdnav_env::Observation;
+use crowdnav_env::{Observation, ROBOT_WIDTH};
 
 /// Padding value of an absent slot (2 × sensor range, spec §2.2).
 pub const PAD: f32 = 30.0;
@@ -28,7 +28,7 @@ impl ObsBatch {
     /// From flat arrays: `robot [B,9]`, `spatial [B,slots,width]`, `detected [B]`.
     pub fn new(robot: Vec<f32>, spatial: Vec<f32>, detected: Vec<usize>, slots: usize, width: usize) -> Self {
         let batch = detected.len();
-        assert_eq!(robot.len(), batch * 9, "robot must be [B, 9]");
+        assert_eq!(robot.len(), batch * ROBOT_WIDTH, "robot must be [B, {ROBOT_WIDTH}]");
         assert_eq!(spatial.len(), batch * slots * width, "spatial must be [B, slots, width]");
         for &n in &detected {
             assert!(n >= 1 && n <= slots, "detected_human_num {n} outside 1..={slots}");
@@ -41,7 +41,7 @@ impl ObsBatch {
         assert!(!obs.is_empty(), "empty observation batch");
         let width = obs[0].width;
         let slots = obs.iter().map(|o| o.detected_human_num()).max().unwrap_or(1);
-        let mut robot = Vec::with_capacity(obs.len() * 9);
+        let mut robot = Vec::with_capacity(obs.len() * ROBOT_WIDTH);
         let mut spatial = Vec::with_capacity(obs.len() * slots * width);
         let mut detected = Vec::with_capacity(obs.len());
         for o in obs {

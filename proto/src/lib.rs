@@ -505,6 +505,13 @@ impl WeightsAssembler {
         Ok(Some((version, blob)))
     }
 
+    /// The receiver refused the version just returned (it would not decode): forget that it was
+    /// completed, so that pieces of that number may complete again (the real version, when a
+    /// junk one with a valid digest came first). Ordering is the receiver's own to keep.
+    pub fn refuse_completed(&mut self) {
+        self.completed = None;
+    }
+
     /// The learner incarnation of the chunks last pushed (and of the version `push` returned).
     pub fn learner(&self) -> u64 {
         self.learner

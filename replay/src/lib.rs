@@ -8,6 +8,7 @@
 
 use std::collections::{HashMap, HashSet, VecDeque};
 
+use crowdnav_env::ROBOT_WIDTH;
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, WireError, tensor};
 use serde::Serialize;
 
@@ -255,13 +256,13 @@ impl ReplayStore {
         let bootstrap = match (&c.bootstrap_robot, &c.bootstrap_spatial, &c.bootstrap_visible) {
             (None, None, None) => None,
             (robot, spatial, visible) => Some(BootstrapObs {
-                robot: tensor(robot, "bootstrap_robot", &[b, 9])?,
+                robot: tensor(robot, "bootstrap_robot", &[b, ROBOT_WIDTH])?,
                 spatial: tensor(spatial, "bootstrap_spatial", &[b, slots, d])?,
                 visible: tensor(visible, "bootstrap_visible", &[b])?,
             }),
         };
         let r = Rollout {
-            robot: tensor(&c.robot, "robot", &[t, b, 9])?,
+            robot: tensor(&c.robot, "robot", &[t, b, ROBOT_WIDTH])?,
             spatial: tensor(&c.spatial, "spatial", &[t, b, slots, d])?,
             visible: tensor(&c.visible, "visible", &[t, b])?,
             actions: tensor(&c.actions, "actions", &[t, b, 2])?,

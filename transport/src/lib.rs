@@ -565,13 +565,14 @@ impl WeightsListener {
 /// Feeds an encoded chunk to an assembler and publishes a completed version if it is newer, or
 /// from another learner incarnation.
 fn offer(sink: &Sink, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
-    let mut assembler = assembler.lock().expect("assembler lock");
-    let done = assembler.push_encoded(chunk);
-    let learner = assembler.learner();
-    drop(assembler);
+    let mut guard = assembler.lock().expect("assembler lock");
+    let done = guard.push_encoded(chunk);
+    let learner = guard.learner();
+    drop(guard);
     match done {
         Ok(Some((version, blob))) => {
             if let Err(why) = (sink.check)(&blob) {
+                assembler.lock().expect("assembler lock").refuse_completed();
                 let n = sink.rejected.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 tracing::warn!("refused weights version {version} of learner {learner} ({} bytes): {why} ({n} refused so far)", blob.len());
                 return;
