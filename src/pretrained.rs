@@ -137,8 +137,11 @@ mod tests {
             let records = crowdnav_env::evaluate(&mut built.env, built.planner.as_mut(), |_| {});
             let summary = crowdnav_env::Summary::new("policy", "validation", &records, built.env.config().time_step, Default::default());
             let want = s.record().unwrap().validation;
-            let got = (summary.episodes, summary.success_rate, summary.collision_rate, summary.timeout_rate);
-            assert_eq!(got, (want.episodes, want.success_rate, want.collision_rate, want.timeout_rate), "{}", s.name);
+            // As episode counts: the recorded rates may differ from these in the last bit.
+            let counts = |n: usize, rates: [f64; 3]| rates.map(|r| (r * n as f64).round() as usize);
+            let got = counts(summary.episodes, [summary.success_rate, summary.collision_rate, summary.timeout_rate]);
+            assert_eq!(summary.episodes, want.episodes, "{}", s.name);
+            assert_eq!(got, counts(want.episodes, [want.success_rate, want.collision_rate, want.timeout_rate]), "{}", s.name);
         }
     }
 }
