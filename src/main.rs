@@ -8,6 +8,7 @@ mod eval;
 mod experiment;
 mod output;
 mod plot;
+mod predictor_figure;
 mod pretrained;
 mod remote;
 mod render;
@@ -55,9 +56,9 @@ enum Command {
     /// Get or locate the HBS dataset.
     #[command(subcommand)]
     Data(data::Command),
-    /// Train and evaluate the PCG / UAW-PCG pedestrian predictor.
+    /// Train, evaluate and draw the PCG / UAW-PCG pedestrian predictor.
     #[command(subcommand)]
-    Predictor(crowdnav_predictor::cli::PredictorCommand),
+    Predictor(PredictorCommand),
     /// Train a policy: the learner in this process plus [run].actors actor processes over zenoh
     /// on loopback (deploy/local.toml is the 2-core default). Ctrl-C stops with a checkpoint.
     Train(train::TrainArgs),
@@ -113,6 +114,17 @@ enum Command {
     Status(remote::StatusArgs),
 }
 
+#[derive(Subcommand, Debug)]
+enum PredictorCommand {
+    #[command(flatten)]
+    Model(crowdnav_predictor::cli::PredictorCommand),
+    /// Draw two predictors on one test window (the paper's PCG vs UAW-PCG figure): observed and
+    /// true paths, predicted means and 1σ ellipses, on axes in metres.
+    ///
+    /// Example: crowdnav predictor render --window 412 --out pcg_vs_uaw.png
+    Render(predictor_figure::Args),
+}
+
 fn main() {
     // Die quietly on a closed pipe (`crowdnav scenarios | head`) like other Unix tools, instead of
     // panicking on the next print.
@@ -143,7 +155,8 @@ fn main() {
         Command::Checkpoints(a) => remote::serve(a),
         Command::Checkpoint(c) => remote::checkpoint(c),
         Command::Status(a) => remote::status(a),
-        Command::Predictor(c) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
+        Command::Predictor(PredictorCommand::Model(c)) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
+        Command::Predictor(PredictorCommand::Render(a)) => predictor_figure::run(a, data),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

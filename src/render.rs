@@ -376,16 +376,16 @@ fn snapshot(env: &CrowdEnv, intrusions: usize, ellipses: bool) -> Snapshot {
 /// The 1σ ellipse of a 2×2 covariance: semi-axes (square roots of the eigenvalues) and the angle
 /// of the major axis from +x, counter-clockwise, in (−π/2, π/2].
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Ellipse {
-    major: f32,
-    minor: f32,
-    angle: f32,
+pub(crate) struct Ellipse {
+    pub(crate) major: f32,
+    pub(crate) minor: f32,
+    pub(crate) angle: f32,
 }
 
 impl Ellipse {
     /// Eigen-decomposition of the symmetric part of `c` (negative eigenvalues, from numerical noise
     /// or a broken predictor, are clamped to 0).
-    fn of_cov(c: [[f32; 2]; 2]) -> Ellipse {
+    pub(crate) fn of_cov(c: [[f32; 2]; 2]) -> Ellipse {
         let (a, b, d) = (c[0][0] as f64, 0.5 * (c[0][1] as f64 + c[1][0] as f64), c[1][1] as f64);
         let mid = 0.5 * (a + d);
         let rad = (0.25 * (a - d) * (a - d) + b * b).sqrt();

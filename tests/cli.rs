@@ -316,3 +316,16 @@ fn a_truncated_recording_is_refused_unless_a_different_file_is_asked_for() {
     assert!(err.contains("loaded without its checksum") && err.contains("(the published recording gives 301)"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }
+
+#[test]
+fn predictor_render_draws_two_models_on_a_test_window() {
+    let dir = temp_dir("predictor-render");
+    let out = dir.join("w.png");
+    let o = crowdnav(&["predictor", "render", "--window", "8", "--dropout", "seeded", "--size", "400", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("test window 8, 8 pedestrians"));
+    let (w, h) = png_size(&out);
+    assert!(w > 400 && h > 400, "{w}×{h}");
+    fails_with(&["predictor", "render", "--window", "99999", "--out", out.to_str().unwrap()], "the test split has windows 0..1081");
+    std::fs::remove_dir_all(dir).ok();
+}
