@@ -26,6 +26,31 @@ pub enum Command {
     /// `uaw_pcg_pred`-sized rollout chunks flat out, the learner decodes, verifies, admits and
     /// batches them; then the `paper` network's weights are broadcast to N actor sessions.
     Ingest(IngestArgs),
+    /// The PPO update alone on a training-shaped batch (2 × 16 env sequences × 30 steps), for
+    /// each network: seconds per update, GFLOP per update, achieved GFLOP/s, and the machine's
+    /// matmul rate at the update's widest shape, so the distance to the floor is one ratio.
+    Ppo(PpoArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PpoArgs {
+    /// The networks to time (repeat the flag): paper, fast [default: both].
+    #[arg(long, value_parser = crowdnav_policy::Network::parse)]
+    network: Vec<crowdnav_policy::Network>,
+    /// Features per pedestrian row: 2 (No pred), 14 (PCG, GT) or 42 (UAW-PCG).
+    #[arg(long, default_value_t = 42)]
+    width: usize,
+    /// Visible pedestrians per step are drawn from 1..=SLOTS (HBS averages about 4).
+    #[arg(long, default_value_t = 8)]
+    slots: usize,
+    /// Timed updates (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    updates: usize,
+    /// TOML config whose [ppo] section is used (epochs, minibatches, ...) [default: the defaults].
+    #[arg(long, value_name = "FILE")]
+    config: Option<std::path::PathBuf>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
 }
 
 #[derive(clap::Args, Debug)]
@@ -128,7 +153,49 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
         Command::Train(args) => bench_train(args, data),
         Command::Predictor(args) => crowdnav_predictor::cli::run_bench(args.with_data_dir(data)),
         Command::Ingest(args) => bench_ingest(args),
+        Command::Ppo(args) => bench_ppo(args),
     }
+}
+
+fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(crowdnav_env::ObsLayout::of_width(a.width).is_some(), "--width {}: allowed values are 2, 14, 42", a.width);
+    anyhow::ensure!(a.slots >= 1 && a.updates >= 1, "--slots and --updates must be at least 1");
+    let ppo = Config::load(a.config.as_deref())?.ppo;
+    let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
+    let mut reports = Vec::new();
+    for n in networks {
+        reports.push(crowdnav_learner::ppo_bench::run(&crowdnav_learner::ppo_bench::PpoBench {
+            name: n.name().into(),
+            network: n.config(a.width),
+            ppo: ppo.clone(),
+            chunks: 2,
+            envs: 16,
+            slots: a.slots,
+            updates: a.updates,
+        })?);
+    }
+    match a.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&reports)?),
+        Format::Table => {
+            let rows: Vec<Vec<String>> = reports
+                .iter()
+                .map(|r| {
+                    vec![
+                        r.network.clone(),
+                        r.samples_per_update.to_string(),
+                        format!("{:.3}", r.update_s_median),
+                        format!("{:.1}", r.gflop_per_update),
+                        format!("{:.1}", r.achieved_gflops),
+                        format!("{:?}", r.matmul_shape),
+                        format!("{:.1}", r.matmul_gflops),
+                        format!("{:.0} %", 100.0 * r.fraction_of_matmul_rate),
+                    ]
+                })
+                .collect();
+            print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul"], &rows);
+        }
+    }
+    Ok(())
 }
 
 fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {

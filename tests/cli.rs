@@ -231,6 +231,7 @@ fn shared_memory_is_off_where_memory_locking_is_limited_and_weights_still_arrive
     let bin = env!("CARGO_BIN_EXE_crowdnav");
     let bench = ["bench", "ingest", "--integrity", "blake3", "--actors", "1", "--seconds", "0.2", "--receivers", "2", "--rounds", "1", "--format", "json"];
     // Root keeps CAP_IPC_LOCK across exec unless it leaves the bounding set.
+    // SAFETY: geteuid has no preconditions.
     let mut argv: Vec<&str> = if unsafe { libc::geteuid() } == 0 { vec!["setpriv", "--bounding-set=-ipc_lock", "--"] } else { vec![] };
     argv.extend(["prlimit", "--memlock=8388608:8388608", "--", bin]);
     argv.extend(bench);

@@ -159,6 +159,7 @@ fn actor_pids(log: &str) -> Vec<i32> {
 fn alive(pid: i32) -> bool {
     // Signal 0 checks existence; a zombie (exited, not yet reaped by init) counts as gone.
     let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|r| r.trim_start().starts_with('Z')));
+    // SAFETY: signal 0 only checks that the pid exists.
     let exists = unsafe { libc::kill(pid, 0) } == 0;
     exists && !zombie
 }
@@ -230,6 +231,7 @@ fn train_restarts_a_killed_actor_and_training_goes_on() {
     let train = Proc::start(&["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--quiet"], dir.join("train.log"));
     wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&train]));
     let pids = actor_pids(&train.log_text());
+    // SAFETY: kill(2) on an actor pid that `train` logged (its child, alive: it sends chunks).
     unsafe { libc::kill(pids[1], libc::SIGKILL) };
     let at_kill = last_version(&run);
     wait_until(LIMIT, "the restart", || actor_pids(&train.log_text()).len() == 3, || logs(&[&train]));

@@ -5,6 +5,7 @@
 pub use crowdnav_checkpoint as checkpoint;
 pub mod ingest_bench;
 pub mod ppo;
+pub mod ppo_bench;
 pub mod replay_service;
 pub mod run;
 

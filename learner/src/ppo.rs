@@ -647,54 +647,6 @@ mod tests {
         assert!((get(half.0)[0] - (get(sync.0)[0] + 0.5 * r0 / 3.0)).abs() < 1e-6);
     }
 
-    /// A chunk of B envs and T steps that `model` really collected on random observations.
-    fn collected(model: &PolicyNet, pc: &PolicyConfig, version: u64, seed: u64) -> Rollout {
-        use rand::RngExt;
-        let (t_len, b, slots, d) = (PpoConfig::default().steps, 3, 4, pc.spatial_width);
-        let dev = Device::flex();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let log_std = model.log_std().into_data().try_into_vec::<f32>().unwrap();
-        let mut r = Rollout {
-            actor_id: "test".into(),
-            incarnation: 1,
-            sequence: seed,
-            policy_version: version,
-            steps: t_len,
-            envs: b,
-            slots,
-            hidden: vec![0.0; b * pc.hidden],
-            ..Default::default()
-        };
-        let mut h = r.hidden.clone();
-        let mut m = vec![1.0f32; b];
-        for t in 0..=t_len {
-            let robot: Vec<f32> = (0..b * 9).map(|_| rng.random_range(-3.0..3.0)).collect();
-            let spatial: Vec<f32> = (0..b * slots * d).map(|_| rng.random_range(-3.0..3.0)).collect();
-            let visible: Vec<f32> = (0..b).map(|_| rng.random_range(1..=slots) as f32).collect();
-            let obs = ObsBatch::new(robot.clone(), spatial.clone(), visible.iter().map(|&n| n as usize).collect(), slots, d);
-            let out = model.act(&obs, &h, &m, &dev);
-            r.masks.extend_from_slice(&m);
-            if t == t_len {
-                r.next_values = out.value;
-                r.bootstrap = Some(crowdnav_replay::BootstrapObs { robot, spatial, visible });
-                break;
-            }
-            let a = crowdnav_policy::sample(&out.mean, &log_std, &mut rng);
-            r.log_probs.extend(log_prob_slice(&a, &out.mean, &log_std));
-            r.actions.extend_from_slice(&a);
-            r.values.extend_from_slice(&out.value);
-            r.robot.extend(robot);
-            r.spatial.extend(spatial);
-            r.visible.extend(visible);
-            r.rewards.extend((0..b).map(|_| rng.random_range(-1.0f32..1.0)));
-            let ends = t == 11 || t == 23;
-            r.timeouts.extend((0..b).map(|e| if ends && e == 1 { 1.0 } else { 0.0 }));
-            m = (0..b).map(|e| if ends && e != 2 { 0.0 } else { 1.0 }).collect();
-            h = out.hidden;
-        }
-        r
-    }
-
     /// What the updated network says about a chunk: its means and values at every step.
     fn outputs(ppo: &Ppo, r: &Rollout) -> Vec<f32> {
         let mut probe = ppo.proximal(&ppo.model.valid(), r);
@@ -712,7 +664,7 @@ mod tests {
         let mut sync = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
         let mut lagged = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
         let actor_view = sync.model.valid();
-        let batch: Vec<Rollout> = (0..2).map(|i| collected(&actor_view, &pc, 5, i)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&actor_view, &pc, 5, i, 3, 4)).collect();
         let old: Vec<Rollout> = batch.iter().map(|r| Rollout { policy_version: 3, ..r.clone() }).collect();
         let a = sync.update(&batch, 5);
         let b = lagged.update(&old, 5);
@@ -733,7 +685,7 @@ mod tests {
         let pc = PolicyConfig::fast(14);
         let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
         let behaviour = pc.init(99, &Device::flex());
-        let batch: Vec<Rollout> = (0..2).map(|i| collected(&behaviour, &pc, 4, i)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&behaviour, &pc, 4, i, 3, 4)).collect();
         let s = ppo.update(&batch, 5);
         assert_eq!(s.policy_lag_max, 1);
         assert!(s.behaviour_log_ratio_abs > 1e-3, "{s:?}");
@@ -756,7 +708,7 @@ mod tests {
         assert_eq!(ls(&paper), vec![0.0, 0.0]);
         assert_eq!(ls(&narrow), vec![-1.0, -1.0]);
         // The same seed gives the same weights otherwise: the means agree.
-        let r = collected(&paper.model.valid(), &pc, 0, 1);
+        let r = crate::ppo_bench::recorded_chunk(&paper.model.valid(), &pc, 0, 1, 3, 4);
         let (a, b) = (paper.proximal(&paper.model.valid(), &r), narrow.proximal(&narrow.model.valid(), &r));
         assert_eq!(a.values, b.values);
         assert_ne!(a.logp, b.logp);
@@ -769,7 +721,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let mut scaled = Ppo::new(PpoConfig { reward_scale: 0.25, ..PpoConfig::default() }, pc.clone(), 11, dev.clone());
         let mut plain = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
-        let batch: Vec<Rollout> = (0..2).map(|i| collected(&plain.model.valid(), &pc, 5, i)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&plain.model.valid(), &pc, 5, i, 3, 4)).collect();
         let quartered: Vec<Rollout> = batch.iter().map(|r| Rollout { rewards: r.rewards.iter().map(|x| x * 0.25).collect(), ..r.clone() }).collect();
         let (a, b) = (scaled.update(&batch, 5), plain.update(&quartered, 5));
         assert_eq!((a.policy_loss, a.value_loss), (b.policy_loss, b.value_loss));
@@ -785,7 +737,7 @@ mod tests {
         let pc = PolicyConfig::fast(14);
         let dev = Device::flex().autodiff();
         let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 3, dev);
-        let mut r = collected(&ppo.model.valid(), &pc, 0, 1);
+        let mut r = crate::ppo_bench::recorded_chunk(&ppo.model.valid(), &pc, 0, 1, 3, 4);
         r.rewards[5] = 3e38; // finite, as admission sees it; its square is not
         let stats = ppo.update(&[r.clone()], 0);
         // Every epoch has the extreme sequence in one minibatch: that step, and only it, goes.
@@ -805,7 +757,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let mut first = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
         let mut second = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
-        let mut batch: Vec<Rollout> = (0..2).map(|i| collected(&first.model.valid(), &pc, 5, i)).collect();
+        let mut batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&first.model.valid(), &pc, 5, i, 3, 4)).collect();
         batch[1].actor_id = "other".into();
         let a = first.update(&batch, 5);
         batch.reverse();

@@ -197,6 +197,7 @@ unsafe fn cell_avx2(net: &FastNet, n: usize, z: &[f32], c: &mut [f32], h_out: &m
     use std::arch::x86_64::*;
     assert!(z.len() >= n * GATES && c.len() >= n * HID && h_out.len() >= n * HID && o.len() >= n && net.out_w.len() == OUT * HID);
     for (r, or) in o[..n].iter_mut().enumerate() {
+        // SAFETY: r < n, and z, c and h_out hold n rows (asserted above); AVX2/FMA are enabled.
         unsafe {
             let zr = z.as_ptr().add(r * GATES);
             let cr = c.as_mut_ptr().add(r * HID);
@@ -345,6 +346,7 @@ unsafe fn gates_avx2(net: &FastNet, n: usize, x: &[f32], z: &mut [f32]) {
 #[inline]
 unsafe fn hidden_block<const R: usize>(panel: *const f32, x: *const f32, z: *mut f32) {
     use std::arch::x86_64::*;
+    // SAFETY: the caller passes pointers to R rows of GATES gates and a full panel (its contract).
     unsafe {
         let mut a: [[__m256; 2]; R] = std::array::from_fn(|r| [_mm256_loadu_ps(z.add(r * GATES)), _mm256_loadu_ps(z.add(r * GATES + 8))]);
         for k in 0..HID {

@@ -90,6 +90,7 @@ impl Proc {
     /// SIGTERM, then waits up to `grace` for a clean exit; true if it exited successfully.
     pub fn terminate(&mut self, grace: Duration) -> bool {
         let Some(mut c) = self.child.take() else { return false };
+        // SAFETY: kill(2) on a child we spawned and have not reaped.
         unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
         let t0 = Instant::now();
         while t0.elapsed() < grace {

@@ -1,0 +1,175 @@
+//! `crowdnav bench ppo`: the PPO update alone, on a batch shaped like the training runs' (2 × 16
+//! env sequences of 30 steps, the network's own sampled actions on random observations), with
+//! its FLOP count and the machine's matmul rate at the update's widest matrix shape, so the
+//! distance to the arithmetic floor is one printed ratio.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use crowdnav_env::ROBOT_WIDTH;
+use crowdnav_policy::{ObsBatch, PolicyConfig, PolicyNet, log_prob_slice};
+use crowdnav_replay::Rollout;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::ppo::{Ppo, PpoConfig};
+
+/// A chunk of `envs` envs and `PpoConfig::default().steps` steps that `model` really collected
+/// on random observations (1 to `slots` visible pedestrians), with two episode ends, a time-out
+/// and the bootstrap observation: what an actor sends, without an env.
+pub fn recorded_chunk(model: &PolicyNet, pc: &PolicyConfig, version: u64, seed: u64, envs: usize, slots: usize) -> Rollout {
+    let (t_len, b, d) = (PpoConfig::default().steps, envs, pc.spatial_width);
+    let dev = Device::flex();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let log_std = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
+    let mut r = Rollout {
+        actor_id: "test".into(),
+        incarnation: 1,
+        sequence: seed,
+        policy_version: version,
+        steps: t_len,
+        envs: b,
+        slots,
+        hidden: vec![0.0; b * pc.hidden],
+        ..Default::default()
+    };
+    let mut h = r.hidden.clone();
+    let mut m = vec![1.0f32; b];
+    for t in 0..=t_len {
+        let robot: Vec<f32> = (0..b * ROBOT_WIDTH).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let spatial: Vec<f32> = (0..b * slots * d).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let visible: Vec<f32> = (0..b).map(|_| rng.random_range(1..=slots) as f32).collect();
+        let obs = ObsBatch::new(robot.clone(), spatial.clone(), visible.iter().map(|&n| n as usize).collect(), slots, d);
+        let out = model.act(&obs, &h, &m, &dev);
+        r.masks.extend_from_slice(&m);
+        if t == t_len {
+            r.next_values = out.value;
+            r.bootstrap = Some(crowdnav_replay::BootstrapObs { robot, spatial, visible });
+            break;
+        }
+        let a = crowdnav_policy::sample(&out.mean, &log_std, &mut rng);
+        r.log_probs.extend(log_prob_slice(&a, &out.mean, &log_std));
+        r.actions.extend_from_slice(&a);
+        r.values.extend_from_slice(&out.value);
+        r.robot.extend(robot);
+        r.spatial.extend(spatial);
+        r.visible.extend(visible);
+        r.rewards.extend((0..b).map(|_| rng.random_range(-1.0f32..1.0)));
+        let ends = t == 11 || t == 23;
+        r.timeouts.extend((0..b).map(|e| if ends && e == 1 { 1.0 } else { 0.0 }));
+        m = (0..b).map(|e| if ends && e != 2 { 0.0 } else { 1.0 }).collect();
+        h = out.hidden;
+    }
+    r
+}
+
+/// What to time.
+#[derive(Debug, Clone)]
+pub struct PpoBench {
+    pub name: String,
+    pub network: PolicyConfig,
+    pub ppo: PpoConfig,
+    /// Chunks per batch and envs per chunk (the training runs: 2 actors × 16 envs).
+    pub chunks: usize,
+    pub envs: usize,
+    /// Visible pedestrians per step are drawn from 1..=slots (HBS: 4 on average, so 8).
+    pub slots: usize,
+    /// Timed updates (one more, untimed, warms up).
+    pub updates: usize,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PpoReport {
+    pub network: String,
+    pub spatial_width: usize,
+    pub samples_per_update: usize,
+    pub update_s_median: f64,
+    pub update_s: Vec<f64>,
+    /// Forward + backward (≈ 3× forward) over every sample of every epoch.
+    pub gflop_per_update: f64,
+    pub achieved_gflops: f64,
+    /// burn's matmul on this machine at `[rows, w] × [w, w]`: a minibatch's rows, the widest layer.
+    pub matmul_shape: [usize; 3],
+    pub matmul_gflops: f64,
+    pub fraction_of_matmul_rate: f64,
+}
+
+pub fn run(b: &PpoBench) -> anyhow::Result<PpoReport> {
+    let dev = Device::flex().autodiff();
+    let mut ppo = Ppo::new(b.ppo.clone(), b.network.clone(), 7, dev);
+    let actor_view = ppo.model.valid();
+    let batch: Vec<Rollout> = (0..b.chunks).map(|i| recorded_chunk(&actor_view, &b.network, 0, i as u64, b.envs, b.slots)).collect();
+    let samples: usize = batch.iter().map(|r| r.steps * r.envs).sum();
+    let visible: Vec<usize> = batch.iter().flat_map(|r| r.visible.iter().map(|&v| v as usize)).collect();
+    // Per step the network runs on B envs at once; FLOPs scale with the visible rows.
+    let forward: u64 = visible.chunks(b.envs).map(|step| b.network.flops_per_step(step)).sum();
+    let flop = 3.0 * b.ppo.epochs as f64 * forward as f64;
+    let mut times = Vec::with_capacity(b.updates);
+    for j in 0..=b.updates {
+        let t0 = Instant::now();
+        let _ = ppo.update(&batch, 0);
+        if j > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let rows = samples.div_ceil(b.ppo.minibatches);
+    let width = b.network.attn_dim.max(b.network.robot_embed).max(b.network.mlp);
+    let rate = matmul_gflops(rows, width);
+    let achieved = flop / median / 1e9;
+    Ok(PpoReport {
+        network: b.name.clone(),
+        spatial_width: b.network.spatial_width,
+        samples_per_update: samples,
+        update_s_median: median,
+        update_s: times,
+        gflop_per_update: flop / 1e9,
+        achieved_gflops: achieved,
+        matmul_shape: [rows, width, width],
+        matmul_gflops: rate,
+        fraction_of_matmul_rate: achieved / rate,
+    })
+}
+
+/// burn's (flex) matmul rate at `[rows, w] × [w, w]`, GFLOP/s, best of a few runs.
+pub fn matmul_gflops(rows: usize, w: usize) -> f64 {
+    let dev = Device::flex();
+    let a = Tensor::<2>::ones([rows, w], &dev);
+    let m = Tensor::<2>::ones([w, w], &dev);
+    let _ = a.clone().matmul(m.clone()).into_data();
+    let reps = (2e9 / (2.0 * (rows * w * w) as f64)).clamp(3.0, 200.0) as usize;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            let _ = a.clone().matmul(m.clone()).into_data();
+        }
+        best = best.min(t0.elapsed().as_secs_f64() / reps as f64);
+    }
+    2.0 * (rows * w * w) as f64 / best / 1e9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bench_times_real_updates_and_counts_their_flops() {
+        let b = PpoBench {
+            name: "fast".into(),
+            network: PolicyConfig::fast(14),
+            ppo: PpoConfig { epochs: 1, ..PpoConfig::default() },
+            chunks: 1,
+            envs: 2,
+            slots: 3,
+            updates: 1,
+        };
+        let r = run(&b).unwrap();
+        assert_eq!((r.samples_per_update, r.update_s.len()), (60, 1));
+        assert!(r.update_s_median > 0.0 && r.gflop_per_update > 0.0 && r.matmul_gflops > 0.0, "{r:?}");
+    }
+}
