@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use burn::tensor::Device;
-use crowdnav_env::{Action, CrowdEnv, Planner};
+use crowdnav_env::{Action, CrowdEnv, Planner, ROBOT_WIDTH};
 
 use crate::net::PolicyNet;
 use crate::obs::ObsBatch;
@@ -28,11 +28,20 @@ impl TrainedPolicy {
         Ok(TrainedPolicy { spec, weights, label: format!("policy(v{})", manifest.counters.version) })
     }
 
-    /// The policy as a deterministic planner, on the CPU.
+    /// The policy as a deterministic planner, on the CPU. A model whose weights are not finite
+    /// (the checkpoint of a poisoned run) is refused here instead of driving into everyone.
     pub fn planner(&self) -> anyhow::Result<PolicyPlanner> {
         let device = Device::flex();
         let model = crate::io::from_bytes(&self.spec.network, &self.weights, &device)?;
-        Ok(PolicyPlanner { model, device, hidden: vec![0.0; self.spec.network.hidden], mask: 0.0, label: self.label.clone() })
+        let (w, hidden) = (self.spec.network.spatial_width, self.spec.network.hidden);
+        let probe = ObsBatch::new(vec![0.0; ROBOT_WIDTH], vec![0.0; w], vec![1], 1, w);
+        let out = model.act(&probe, &vec![0.0; hidden], &[0.0], &device);
+        anyhow::ensure!(
+            out.mean.iter().chain(&out.value).chain(&out.hidden).all(|x| x.is_finite()),
+            "{}: the model's weights are not finite (its outputs are NaN or infinite); it cannot be evaluated",
+            self.label
+        );
+        Ok(PolicyPlanner { model, device, hidden: vec![0.0; hidden], mask: 0.0, label: self.label.clone() })
     }
 }
 
@@ -60,5 +69,26 @@ impl Planner for PolicyPlanner {
         self.hidden = out.hidden;
         self.mask = 1.0;
         [out.mean[0], out.mean[1]]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Network, PolicySpec};
+
+    #[test]
+    fn a_model_with_non_finite_weights_is_refused_and_a_sound_one_plans() {
+        let env = crowdnav_env::EnvConfig::default();
+        let spec = PolicySpec::new(Network::Fast.config(2), env, None).unwrap();
+        let weights = crate::io::to_bytes(&spec.network.init(3, &Device::flex())).unwrap();
+        let sound = TrainedPolicy { spec: spec.clone(), weights: weights.clone(), label: "sound".into() };
+        assert!(sound.planner().is_ok());
+        // 0xFF…: a NaN f32 at any alignment, over a stretch of the parameter data.
+        let mut poisoned = weights;
+        let mid = poisoned.len() / 2;
+        poisoned[mid..mid + 65_536].fill(0xFF);
+        let err = TrainedPolicy { spec, weights: poisoned, label: "poisoned".into() }.planner().err().expect("refused").to_string();
+        assert!(err.contains("poisoned: the model's weights are not finite"), "{err}");
     }
 }
