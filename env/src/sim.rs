@@ -165,6 +165,21 @@ pub fn wrap_to_pi(a: f64) -> f64 {
 }
 
 /// The crowd-navigation environment.
+///
+/// The paper's Human-Driver row on the test split (the authors' evaluation protocol):
+///
+/// ```no_run
+/// use crowdnav_env::{CrowdEnv, EnvConfig, HumanDriver, MetricOptions, Split, Summary};
+///
+/// let mut cfg = EnvConfig::default();
+/// cfg.human_driver = true;
+/// let set = crowdnav_env::load_scenarios("../shared/data/hbs.csv".as_ref(), &cfg)?;
+/// let mut env = CrowdEnv::new(cfg, crowdnav_env::scenario_list(&set, Some(Split::Test)), None)?;
+/// let records = crowdnav_env::evaluate(&mut env, &mut HumanDriver, |_| {});
+/// let row = Summary::new("human-driver", "test", &records, 0.5, MetricOptions::default());
+/// assert_eq!(row.success_rate, 1.0);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct CrowdEnv {
     cfg: EnvConfig,
     scenarios: Arc<Vec<Arc<Scenario>>>,

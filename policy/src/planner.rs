@@ -12,6 +12,20 @@ use crate::obs::ObsBatch;
 use crate::spec::PolicySpec;
 
 /// A trained policy: what it is, its weights (burnpack bytes), and a label for reports.
+///
+/// Loading a checkpoint (or a shipped policy's directory) and driving the env it was trained in:
+///
+/// ```no_run
+/// use crowdnav_policy::TrainedPolicy;
+///
+/// let policy = TrainedPolicy::load("runs/local".as_ref())?;
+/// let predictor = policy.spec.load_predictor(None, None)?;
+/// let set = crowdnav_env::load_scenarios("../shared/data/hbs.csv".as_ref(), &policy.spec.env)?;
+/// let test = crowdnav_env::scenario_list(&set, Some(crowdnav_env::Split::Test));
+/// let mut env = crowdnav_env::CrowdEnv::new(policy.spec.env.clone(), test, predictor.map(|p| p as _))?;
+/// let records = crowdnav_env::evaluate(&mut env, &mut policy.planner()?, |_| {});
+/// # Ok::<(), anyhow::Error>(())
+/// ```
 #[derive(Debug, Clone)]
 pub struct TrainedPolicy {
     pub spec: PolicySpec,
