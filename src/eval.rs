@@ -114,6 +114,9 @@ pub struct PlannerArgs {
     /// them with the rows they scored).
     #[arg(long, value_name = "NAME")]
     pub pretrained: Option<String>,
+    /// The policy, once read: env, predictor, dropout and planner all come from it.
+    #[arg(skip)]
+    pub loaded: std::sync::OnceLock<Box<TrainedPolicy>>,
 }
 
 /// An env with its planner; `mpc` gives the MPC planners' per-step statistics.
@@ -135,6 +138,7 @@ impl PlannerArgs {
             config: None,
             checkpoint: Some(checkpoint.to_path_buf()),
             pretrained: None,
+            loaded: Default::default(),
         }
     }
 
@@ -151,7 +155,7 @@ impl PlannerArgs {
     /// one), with the CLI overrides.
     pub fn env_config(&self) -> anyhow::Result<EnvConfig> {
         let trained = self.trained_policy()?;
-        let mut env = match (&self.config, &trained) {
+        let mut env = match (&self.config, trained) {
             (None, Some(policy)) => policy.spec.env.clone(),
             _ => Config::load(self.config.as_deref())?.env,
         };
@@ -168,7 +172,7 @@ impl PlannerArgs {
             anyhow::bail!("--planner human-driver replays the log in the no-prediction env; drop --prediction");
         }
         if env.prediction == PredictionMode::Inferred {
-            self.predictor_spec(trained.as_ref())?.configure(&mut env)?;
+            self.predictor_spec(trained)?.configure(&mut env)?;
         } else if let Some(p) = &self.predictor {
             anyhow::bail!("--predictor {p} is the model of `--prediction inferred`, but the prediction is `{}`", env.prediction.name());
         }
@@ -179,8 +183,9 @@ impl PlannerArgs {
         Ok(env)
     }
 
-    /// The policy of `--planner policy` (its spec and weights), from --checkpoint or --pretrained.
-    fn trained_policy(&self) -> anyhow::Result<Option<TrainedPolicy>> {
+    /// The policy of `--planner policy` (its spec and weights), from --checkpoint or --pretrained;
+    /// read (and verified) once.
+    fn trained_policy(&self) -> anyhow::Result<Option<&TrainedPolicy>> {
         if self.planner != PlannerArg::Policy {
             anyhow::ensure!(
                 self.checkpoint.is_none() && self.pretrained.is_none(),
@@ -189,14 +194,18 @@ impl PlannerArgs {
             );
             return Ok(None);
         }
-        match (&self.checkpoint, &self.pretrained) {
-            (Some(path), _) => TrainedPolicy::load(path).map(Some),
-            (None, Some(name)) => crate::pretrained::find(name)?.policy().map(Some),
+        if let Some(p) = self.loaded.get() {
+            return Ok(Some(p));
+        }
+        let policy = match (&self.checkpoint, &self.pretrained) {
+            (Some(path), _) => TrainedPolicy::load(path)?,
+            (None, Some(name)) => crate::pretrained::find(name)?.policy()?,
             (None, None) => anyhow::bail!(
                 "--planner policy needs --checkpoint PATH (a run dir, its checkpoints/, latest, or a version dir) or --pretrained NAME (one of: {})",
                 crate::pretrained::names()
             ),
-        }
+        };
+        Ok(Some(self.loaded.get_or_init(|| Box::new(policy))))
     }
 
     /// The `--predictor` model; a policy defaults to its training one, anything else to UAW-PCG.
@@ -212,7 +221,7 @@ impl PlannerArgs {
     /// The `--dropout` mode; a policy defaults to the one it was trained with (so that it sees
     /// the forecasts it learned from).
     pub fn dropout(&self) -> DropoutMode {
-        self.dropout.or_else(|| self.trained_policy().ok().flatten().and_then(|t| t.spec.predictor.map(|p| p.dropout))).unwrap_or(DropoutMode::On)
+        self.dropout.or_else(|| self.trained_policy().ok().flatten().and_then(|t| t.spec.predictor.as_ref().map(|p| p.dropout))).unwrap_or(DropoutMode::On)
     }
 
     /// The trained predictor of `--prediction inferred` (None for the other modes).
@@ -220,7 +229,7 @@ impl PlannerArgs {
         if cfg.prediction != PredictionMode::Inferred {
             return Ok(None);
         }
-        let spec = self.predictor_spec(self.trained_policy()?.as_ref())?;
+        let spec = self.predictor_spec(self.trained_policy()?)?;
         let opts = PredictorOptions { dropout: self.dropout(), ..PredictorOptions::default() };
         let p = spec.load(data, &opts).with_context(|| format!("--predictor {spec}"))?;
         tracing::debug!("predictor {} (uncertainty-aware: {}, dropout {:?})", p.name(), p.uncertainty_aware(), opts.dropout);

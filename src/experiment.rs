@@ -242,6 +242,7 @@ impl BaselineSpec {
             config: self.config.clone(),
             checkpoint: None,
             pretrained: None,
+            loaded: Default::default(),
         };
         args.env_config()?;
         Ok(args)

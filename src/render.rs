@@ -1173,6 +1173,7 @@ mod tests {
             config: None,
             checkpoint: None,
             pretrained: None,
+            loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();
         let set = load_scenarios(Some(&data_dir()), &cfg).expect("the HBS dataset (set CROWDNAV_DATA_DIR)");
@@ -1218,6 +1219,7 @@ mod tests {
             config: None,
             checkpoint: None,
             pretrained: None,
+            loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();
         assert!(cfg.uncertainty_aware && cfg.features_per_pedestrian() == 42);
