@@ -375,21 +375,6 @@ struct TrainReport {
     fraction_of_floor: f64,
 }
 
-/// f32 matmul GFLOP/s of this machine through burn (one 256×256×256 product, repeated).
-fn matmul_gflops() -> f64 {
-    use burn::tensor::{Device, Tensor};
-    let dev = Device::flex();
-    let a = Tensor::<2>::ones([256, 256], &dev);
-    let b = Tensor::<2>::ones([256, 256], &dev);
-    let _ = a.clone().matmul(b.clone()).into_data();
-    let n = 40;
-    let t0 = Instant::now();
-    for _ in 0..n {
-        let _ = a.clone().matmul(b.clone()).into_data();
-    }
-    (n as f64 * 2.0 * 256f64.powi(3)) / t0.elapsed().as_secs_f64() / 1e9
-}
-
 fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let mut cfg = Config::load(Some(&args.config))?;
     if let Some(n) = args.network {
@@ -428,7 +413,7 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     let flops_acting = policy.flops_per_step(&[4]) as f64;
     let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };
     let flops_ppo = cfg.ppo.epochs as f64 * 3.0 * flops_acting;
-    let gflops = matmul_gflops();
+    let gflops = crowdnav_learner::ppo_bench::matmul_gflops(256, 256);
     let floor = gflops * 1e9 / (flops_acting + flops_prediction + flops_ppo);
     let report = TrainReport {
         benchmark: "train",

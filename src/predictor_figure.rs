@@ -50,13 +50,9 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
         None => (0..test.len().min(200)).max_by_key(|&i| (test[i].n(), std::cmp::Reverse(i))).context("no test windows")?,
     };
     let w = *test.get(index).with_context(|| format!("--window {index}: the test split has windows 0..{}", test.len()))?;
-    let dir = crowdnav_env::data_dir::locate(data).map_err(anyhow::Error::msg)?;
     let mut predictions: Vec<(String, Vec<PedPrediction>)> = Vec::new();
     for name in &args.models {
-        let params = match PredictorSpec::parse(name)? {
-            PredictorSpec::Pretrained(p) => p.load(&dir)?,
-            PredictorSpec::File(path) => crowdnav_predictor::Params::load(&path)?,
-        };
+        let params = PredictorSpec::parse(name)?.params(data)?;
         let mut out = Vec::new();
         let dropout = args.dropout.with_seed(1);
         Engine::new(FastNet::new(&params)).run(&[window_group(w, Inside::Skip, [WINDOW_KEY, w.start as u64])], dropout, &mut out, None);

@@ -83,7 +83,6 @@ impl PolicySpec {
     }
 
     fn check(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.format <= Self::FORMAT, "policy spec format {} is newer than this build reads ({}): update crowdnav", self.format, Self::FORMAT);
         let width = self.env.features_per_pedestrian();
         anyhow::ensure!(
             self.network.spatial_width == width,

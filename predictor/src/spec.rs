@@ -61,21 +61,29 @@ impl PredictorSpec {
     /// The model. `data_dir` holds the authors' `predictor_weights/`; `None` uses the usual
     /// lookup (`CROWDNAV_DATA_DIR`, then the user cache).
     pub fn load(&self, data_dir: Option<&Path>, opts: &PredictorOptions) -> anyhow::Result<Arc<PcgPredictor>> {
-        let (label, params) = match self {
-            PredictorSpec::Pretrained(p) => {
-                let dir = match p {
-                    Pretrained::UawPcg | Pretrained::PcgItsc2023 => crowdnav_env::data_dir::locate(data_dir).map_err(anyhow::Error::msg)?,
-                    Pretrained::CrowdnavUawPcg | Pretrained::CrowdnavPcg => PathBuf::new(),
-                };
-                (p.name().to_string(), p.load(&dir)?)
-            }
-            PredictorSpec::File(path) => (path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(), Params::load(path)?),
+        let params = self.params(data_dir)?;
+        let label = match self {
+            PredictorSpec::Pretrained(p) => p.name().to_string(),
+            PredictorSpec::File(path) => path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
         };
         let uaw = match opts.uncertainty_aware {
             Some(uaw) => uaw,
             None => self.uncertainty_aware()?,
         };
         Ok(Arc::new(PcgPredictor::new(label, &params, uaw, opts)))
+    }
+}
+
+impl PredictorSpec {
+    /// The network's parameters (the authors' from `data_dir`'s `predictor_weights/`).
+    pub fn params(&self, data_dir: Option<&Path>) -> anyhow::Result<Params> {
+        match self {
+            PredictorSpec::Pretrained(p @ (Pretrained::UawPcg | Pretrained::PcgItsc2023)) => {
+                p.load(&crowdnav_env::data_dir::locate(data_dir).map_err(anyhow::Error::msg)?)
+            }
+            PredictorSpec::Pretrained(p) => p.load(&PathBuf::new()),
+            PredictorSpec::File(path) => Params::load(path),
+        }
     }
 }
 
