@@ -332,6 +332,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         run: cfg.run.name.clone(),
         steps: cfg.ppo.steps,
         policy: cfg.run.policy_config(cfg.env.features_per_pedestrian()),
+        env: cfg.env.clone(),
         settings: cfg.learner.clone(),
         zenoh: cfg.zenoh.clone(),
         chunk_key: chunk_key(&cfg.run)?,

@@ -4,8 +4,9 @@
 
 mod common;
 
+use std::io::Write;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use common::{Proc, config, free_port, metrics, temp_dir, wait_until};
 
@@ -188,6 +189,8 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     use crowdnav_proto::Message;
     let dir = temp_dir("strangers");
     let cfg = config(&dir, "strangers", 1, "checkpoint_every = 100");
+    // Gossip on (off by default; see the next test), so that the stranger reaches the actor.
+    std::fs::OpenOptions::new().append(true).open(&cfg).unwrap().write_all(b"gossip = true\n").unwrap();
     let run = dir.join("run");
     let port = free_port();
     let l = learner(&cfg, &run, port, false, "learner.log");
@@ -196,11 +199,12 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     let keys = crowdnav_transport::Keys::new(&format!("strangers-{}", std::process::id())).unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        // A listening peer: gossip brings the actor to it, as it would any stranger's.
+        // A listening peer: gossip brings the actor to it.
         let zc = crowdnav_transport::ZenohConfig {
             connect: vec![format!("tcp/127.0.0.1:{port}")],
             listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
             shared_memory: false,
+            gossip: true,
             ..Default::default()
         };
         let s = crowdnav_transport::open(&zc).await.unwrap();
@@ -220,6 +224,48 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     let log = a0.log_text();
     assert!(log.contains("refused a control message") && log.contains("unsigned"), "{log}");
     assert!(log.contains("version 1000000: not sealed with the run's key"), "{log}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// With gossip off (the default) an actor connects to the endpoints it is given, not to a
+/// listening stranger that joined the learner: the stranger hears none of its rollouts and cannot
+/// reach it with a message (a peer does not relay for another).
+#[test]
+fn with_gossip_off_an_actor_never_connects_to_a_stranger() {
+    let dir = temp_dir("no-gossip");
+    let cfg = config(&dir, "no-gossip", 1, "checkpoint_every = 100");
+    let run = dir.join("run");
+    let port = free_port();
+    let l = learner(&cfg, &run, port, false, "learner.log");
+    let a0 = actor(&cfg, port, 0, "actor-0.log");
+    wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&l, &a0]));
+    let keys = crowdnav_transport::Keys::new(&format!("no-gossip-{}", std::process::id())).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (heard, at) = rt.block_on(async {
+        let zc = crowdnav_transport::ZenohConfig {
+            connect: vec![format!("tcp/127.0.0.1:{port}")],
+            listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+            shared_memory: false,
+            gossip: true,
+            ..Default::default()
+        };
+        let s = crowdnav_transport::open(&zc).await.unwrap();
+        let rollouts = s.declare_subscriber(keys.all_rollouts()).await.unwrap();
+        let at = last_version(&run);
+        let (mut heard, deadline) = (0, Instant::now() + LIMIT);
+        while last_version(&run) < at + 3 && Instant::now() < deadline {
+            if let Ok(Ok(_)) = tokio::time::timeout(Duration::from_millis(200), rollouts.recv_async()).await {
+                heard += 1;
+            }
+            s.put(keys.control(), "stop").await.unwrap();
+        }
+        s.close().await.unwrap();
+        (heard, at)
+    });
+    assert!(last_version(&run) >= at + 3, "training stalled:\n{}", logs(&[&l, &a0]));
+    assert_eq!(heard, 0, "a stranger heard the actor's rollouts");
+    let log = a0.log_text();
+    assert!(!log.contains("refused a control message"), "a stranger's message reached the actor:\n{log}");
     std::fs::remove_dir_all(dir).ok();
 }
 

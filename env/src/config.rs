@@ -181,6 +181,10 @@ impl Default for EnvConfig {
     }
 }
 
+/// Frames an episode is assumed to last at most, for the bounds a learner checks actors' data
+/// against: 7× the longest HBS scenario (110 frames) plus its `extended_time_out`.
+pub const MAX_EPISODE_FRAMES: usize = 1000;
+
 /// A configuration value that cannot work: which field, what it is, what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("config field `{field}`: {message}")]
@@ -202,6 +206,26 @@ impl EnvConfig {
             DangerPenalty::SpeedIndependent => false,
             DangerPenalty::Auto => self.prediction == PredictionMode::None,
         }
+    }
+
+    /// The largest |reward| one step of an RL-driven episode (at most [`MAX_EPISODE_FRAMES`]
+    /// long) can produce: the larger of the terminal, danger and progress terms, plus the spin,
+    /// backward and prediction penalties. What a learner admits from actors (a value beyond it
+    /// did not come from this env).
+    pub fn reward_bound(&self) -> f64 {
+        let rw = &self.reward;
+        let stride = self.robot.v_pref * self.time_step;
+        let terminal = rw.success_reward.abs().max(rw.collision_penalty.abs()).max(rw.vehicle_collision_penalty.abs());
+        // dmin lies in [0, discomfort_dist) on a danger step; the speed factor is at most 2.
+        let danger = rw.discomfort_dist * rw.discomfort_penalty_factor.abs() * self.time_step * 2.0;
+        // Faithfully the potential stands still on danger steps, so the progress paid after them
+        // covers every step since it last moved.
+        let progress = if self.fixes.progress_on_danger_steps { stride } else { stride * MAX_EPISODE_FRAMES as f64 };
+        let spin = rw.spin_penalty.abs() * self.robot.max_heading_change.powi(2);
+        let backward = rw.backward_penalty.abs() * self.robot.v_pref;
+        // 2·collision_penalty / 2^(k+2) with k ≥ 0.
+        let prediction = rw.collision_penalty.abs() / 2.0;
+        terminal.max(danger).max(progress) + spin + backward + prediction
     }
 
     /// Checks every value the simulator cannot run with, naming the field.

@@ -8,6 +8,12 @@ use crate::config::{EnvConfig, PredictionMode};
 /// r, gx, gy, v_pref, θ]`.
 pub const ROBOT_WIDTH: usize = 2 + 7;
 
+/// No observation feature of this env reaches this magnitude: positions, offsets and padding are
+/// tens of metres, speeds a few m/s, an unwrapped heading at most `max_heading_change` per frame
+/// over [`crate::MAX_EPISODE_FRAMES`], and a predicted variance of (100 m)² would mean no
+/// prediction at all. What a learner admits from actors.
+pub const OBSERVATION_BOUND: f32 = 1e4;
+
 /// What a pedestrian row holds, by prediction mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObsLayout {

@@ -22,9 +22,9 @@ pub const HISTORY: usize = 6;
 /// Prediction horizon K (frames), fixed by the published predictors.
 pub const HORIZON: usize = 6;
 
-pub use config::{ConfigError, EnvConfig, PredictionMode};
+pub use config::{ConfigError, EnvConfig, MAX_EPISODE_FRAMES, PredictionMode};
 pub use dataset::{DataError, Dataset};
-pub use layout::{ObsLayout, ROBOT_WIDTH};
+pub use layout::{OBSERVATION_BOUND, ObsLayout, ROBOT_WIDTH};
 pub use metrics::{EpisodeRecord, MeanStd, MetricOptions, Outcome, Summary};
 pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
 pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};

@@ -17,6 +17,8 @@ pub enum Outcome {
 }
 
 impl Outcome {
+    pub const ALL: [Outcome; 4] = [Outcome::Success, Outcome::Collision, Outcome::VehicleCollision, Outcome::Timeout];
+
     pub fn name(self) -> &'static str {
         match self {
             Outcome::Success => "success",

@@ -1,12 +1,17 @@
 //! Conformance with the authors' code: the golden human-driver traces and validation rows
-//! (`../shared/golden/env/`, tolerances from its README §5.1) and the published Table III row.
+//! (`../shared/golden/env/`, tolerances from its README §5.1) and the published Table III row;
+//! and the bounds a learner admits actors' data within, checked on every scenario.
 
 mod common;
 
 use std::sync::Arc;
 
 use common::Table;
-use crowdnav_env::{CrowdEnv, EnvConfig, GoalSeek, HumanDriver, MetricOptions, Planner, Split, StepInfo, Summary, evaluate, run_episode, scenario_list};
+use crowdnav_env::config::DangerPenalty;
+use crowdnav_env::{
+    CrowdEnv, EnvConfig, GoalSeek, HumanDriver, MAX_EPISODE_FRAMES, MetricOptions, OBSERVATION_BOUND, Planner, PredictionMode, Split, StepInfo, Summary,
+    evaluate, run_episode, scenario_list,
+};
 
 fn human_env(split: Option<Split>) -> CrowdEnv {
     let cfg = EnvConfig { human_driver: true, ..EnvConfig::default() };
@@ -188,4 +193,50 @@ fn goal_seek_reference_rows() {
         assert_eq!(format!("{:.2}", s.timeout_rate), format!("{timeout:.2}"), "{fraction}");
         check_row(&s, success, row);
     }
+}
+
+/// Every reward and observation feature the RL-driven env produces on the data lies within
+/// `reward_bound()` and `OBSERVATION_BOUND`, for drivers that push each term to its extreme (full
+/// speed, full turns, reversing, a seeded random walk), with and without the prediction reward.
+#[test]
+fn rewards_and_observations_stay_within_the_admission_bounds() {
+    let truth = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
+    let sd_truth =
+        EnvConfig { reward: crowdnav_env::config::RewardConfig { danger_penalty: DangerPenalty::SpeedDependent, ..truth.reward.clone() }, ..truth.clone() };
+    let mut largest = 0.0f64;
+    for cfg in [EnvConfig::default(), sd_truth] {
+        let bound = cfg.reward_bound();
+        let mut env = CrowdEnv::new(cfg.clone(), scenario_list(&common::scenarios(), None), None).unwrap();
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        for driver in 0..4 {
+            for i in 0..env.scenarios().len() {
+                env.reset(i);
+                for step in 0.. {
+                    rng ^= rng << 13;
+                    rng ^= rng >> 7;
+                    rng ^= rng << 17;
+                    let u = |bits: u64| (bits % 2001) as f32 / 1000.0 - 1.0;
+                    let action = match driver {
+                        0 => [1.0, 0.0],
+                        1 => [1.0, if step % 8 < 4 { 1.0 } else { -1.0 }],
+                        2 => [-1.0, 1.0],
+                        _ => [u(rng), u(rng >> 20)],
+                    };
+                    let t = env.step(action);
+                    assert!(t.reward.abs() <= bound, "scenario {i}, driver {driver}: reward {} beyond the bound {bound}", t.reward);
+                    largest = largest.max(t.reward.abs());
+                    let o = env.observation();
+                    for &x in o.robot_node.iter().chain(&o.temporal_edges).chain(&o.spatial_edges) {
+                        assert!(x.abs() < OBSERVATION_BOUND, "scenario {i}: observation feature {x}");
+                    }
+                    if t.done {
+                        assert!(env.steps() <= MAX_EPISODE_FRAMES);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    // A bound far above every reward would let a poisoner through unnoticed: it is not vacuous.
+    assert!(largest >= 20.0, "largest |reward| seen {largest}");
 }

@@ -18,6 +18,8 @@ use libfuzzer_sys::fuzz_target;
 #[derive(Clone, Copy)]
 enum Kind {
     Real,
+    /// A GRU state, in [−1, 1].
+    Hidden,
     Count,
     Binary,
 }
@@ -33,8 +35,11 @@ fn value(u: &mut Unstructured, kind: Kind, slots: usize) -> Result<f32> {
         10 => 0.5,
         9 => slots as f32 + 1.0,
         8 => f32::MIN_POSITIVE / 2.0,
+        // Finite, but beyond what the env or the policy produces.
+        7 => *u.choose(&[3e38, -3e38, 1e5, 1.0 + f32::EPSILON])?,
         _ => match kind {
             Kind::Real => f32::from(u.arbitrary::<i8>()?) / 8.0,
+            Kind::Hidden => f32::from(u.arbitrary::<i8>()?) / 128.0,
             Kind::Count => u.int_in_range(1..=slots.max(1) as u32)? as f32,
             Kind::Binary => f32::from(u8::from(u.arbitrary::<bool>()?)),
         },
@@ -118,7 +123,7 @@ fn chunk(u: &mut Unstructured) -> Result<RolloutChunk> {
         masks: tensor(u, &[t + 1, b], Kind::Binary, s)?,
         timeouts: tensor(u, &[t, b], Kind::Binary, s)?,
         next_values: tensor(u, &[b], Kind::Real, s)?,
-        hidden: tensor(u, &[b, H], Kind::Real, s)?,
+        hidden: tensor(u, &[b, H], Kind::Hidden, s)?,
         episodes: Vec::new(),
         mac: Default::default(),
         bootstrap_robot: None,
@@ -142,10 +147,10 @@ fn chunk(u: &mut Unstructured) -> Result<RolloutChunk> {
         let mut e = EpisodeStats {
             scenario: u.arbitrary()?,
             outcome: (*u.choose(&["success", "collision", "vehicle_collision", "timeout"])?).into(),
-            steps: u.arbitrary()?,
-            episode_return: u.arbitrary()?,
-            path_length_m: u.arbitrary()?,
-            intrusion_steps: u.arbitrary()?,
+            steps: if one_in(u, 8)? { u.arbitrary()? } else { u.int_in_range(1..=200)? },
+            episode_return: value(u, Kind::Real, 1)? * 20.0,
+            path_length_m: if one_in(u, 8)? { u.arbitrary()? } else { f32::from(u.arbitrary::<u8>()?) },
+            intrusion_steps: if one_in(u, 8)? { u.arbitrary()? } else { u.int_in_range(0..=200)? },
         };
         if one_in(u, 8)? {
             // A long outcome string pushes the chunk over the size limit.

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use crowdnav_proto::{ChunkKey, Integrity, RolloutChunk, Tensor};
-use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout};
+use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout, ValueBounds};
 
 /// Rollout length T: small, so that valid chunks are within the fuzzer's reach.
 pub const T: usize = 3;
@@ -38,11 +38,18 @@ pub fn config(signed: bool) -> AdmissionConfig {
         max_envs: MAX_ENVS,
         capacity: 8,
         chunk_key: signed.then(key),
+        bounds: bounds(),
     }
 }
 
-fn all_finite(name: &str, v: &[f32]) {
+/// The bounds of the default env (the learner's, for the paper's reward constants).
+pub fn bounds() -> ValueBounds {
+    ValueBounds::of(&crowdnav_env::EnvConfig::default())
+}
+
+fn all_finite(name: &str, v: &[f32], bound: f32) {
     assert!(v.iter().all(|x| x.is_finite()), "admitted a non-finite value in `{name}`");
+    assert!(v.iter().all(|x| x.abs() <= bound), "admitted a value of `{name}` beyond ±{bound}");
 }
 
 /// Everything a stored rollout must satisfy, whatever the bytes were.
@@ -54,22 +61,23 @@ pub fn check_rollout(r: &Rollout, learner_version: u64) {
     assert!((1..=128).contains(&r.actor_id.len()), "actor id of {} bytes", r.actor_id.len());
     assert!(r.policy_version <= learner_version, "a chunk from the future is stored");
     assert!(learner_version - r.policy_version <= MAX_POLICY_LAG, "a stale chunk is stored");
-    let shapes: [(&str, &[f32], usize); 11] = [
-        ("robot", &r.robot, t * b * 9),
-        ("spatial", &r.spatial, t * b * s * D),
-        ("visible", &r.visible, t * b),
-        ("actions", &r.actions, t * b * 2),
-        ("log_probs", &r.log_probs, t * b),
-        ("values", &r.values, t * b),
-        ("rewards", &r.rewards, t * b),
-        ("masks", &r.masks, (t + 1) * b),
-        ("timeouts", &r.timeouts, t * b),
-        ("next_values", &r.next_values, b),
-        ("hidden", &r.hidden, b * H),
+    let bd = bounds();
+    let shapes: [(&str, &[f32], usize, f32); 11] = [
+        ("robot", &r.robot, t * b * 9, bd.observation),
+        ("spatial", &r.spatial, t * b * s * D, bd.observation),
+        ("visible", &r.visible, t * b, f32::MAX),
+        ("actions", &r.actions, t * b * 2, bd.policy_output),
+        ("log_probs", &r.log_probs, t * b, bd.policy_output),
+        ("values", &r.values, t * b, bd.value),
+        ("rewards", &r.rewards, t * b, bd.reward),
+        ("masks", &r.masks, (t + 1) * b, f32::MAX),
+        ("timeouts", &r.timeouts, t * b, f32::MAX),
+        ("next_values", &r.next_values, b, bd.value),
+        ("hidden", &r.hidden, b * H, bd.hidden),
     ];
-    for (name, v, n) in shapes {
+    for (name, v, n, bound) in shapes {
         assert_eq!(v.len(), n, "`{name}` has {} values, shape says {n}", v.len());
-        all_finite(name, v);
+        all_finite(name, v, bound);
     }
     let counts_ok = |v: &[f32]| v.iter().all(|&n| n >= 1.0 && n <= s as f32 && n.fract() == 0.0);
     assert!(counts_ok(&r.visible), "visible counts outside 1..={s}");
@@ -78,9 +86,9 @@ pub fn check_rollout(r: &Rollout, learner_version: u64) {
         assert_eq!(o.robot.len(), b * 9, "bootstrap_robot");
         assert_eq!(o.spatial.len(), b * s * D, "bootstrap_spatial");
         assert_eq!(o.visible.len(), b, "bootstrap_visible");
-        all_finite("bootstrap_robot", &o.robot);
-        all_finite("bootstrap_spatial", &o.spatial);
-        all_finite("bootstrap_visible", &o.visible);
+        all_finite("bootstrap_robot", &o.robot, bd.observation);
+        all_finite("bootstrap_spatial", &o.spatial, bd.observation);
+        all_finite("bootstrap_visible", &o.visible, f32::MAX);
         assert!(counts_ok(&o.visible), "bootstrap visible counts outside 1..={s}");
     }
 }
@@ -144,17 +152,19 @@ pub fn expect_admit(c: &RolloutChunk, encoded: &[u8], signed: bool, version: u64
         let v: Vec<f32> = x.data.chunks_exact(4).map(|q| f32::from_le_bytes([q[0], q[1], q[2], q[3]])).collect();
         v.iter().all(|f| f.is_finite()).then_some(v)
     };
-    let plain: [(&Option<Tensor>, Vec<usize>); 8] = [
-        (&c.robot, vec![t, b, 9]),
-        (&c.spatial, vec![t, b, s, D]),
-        (&c.actions, vec![t, b, 2]),
-        (&c.log_probs, vec![t, b]),
-        (&c.values, vec![t, b]),
-        (&c.rewards, vec![t, b]),
-        (&c.next_values, vec![b]),
-        (&c.hidden, vec![b, H]),
+    let bd = bounds();
+    let plain: [(&Option<Tensor>, Vec<usize>, f32); 8] = [
+        (&c.robot, vec![t, b, 9], bd.observation),
+        (&c.spatial, vec![t, b, s, D], bd.observation),
+        (&c.actions, vec![t, b, 2], bd.policy_output),
+        (&c.log_probs, vec![t, b], bd.policy_output),
+        (&c.values, vec![t, b], bd.value),
+        (&c.rewards, vec![t, b], bd.reward),
+        (&c.next_values, vec![b], bd.value),
+        (&c.hidden, vec![b, H], bd.hidden),
     ];
-    if plain.iter().any(|(x, shape)| values(x, shape).is_none()) {
+    let within = |v: Vec<f32>, bound: f32| v.iter().all(|x| x.abs() <= bound);
+    if plain.iter().any(|(x, shape, bound)| !values(x, shape).is_some_and(|v| within(v, *bound))) {
         return false;
     }
     let count_ok = |n: f32| n >= 1.0 && n <= s as f32 && n.fract() == 0.0;
@@ -168,7 +178,8 @@ pub fn expect_admit(c: &RolloutChunk, encoded: &[u8], signed: bool, version: u64
     match (&c.bootstrap_robot, &c.bootstrap_spatial, &c.bootstrap_visible) {
         (None, None, None) => {}
         (robot, spatial, visible) => {
-            if values(robot, &[b, 9]).is_none() || values(spatial, &[b, s, D]).is_none() {
+            let obs = |x, shape: &[usize]| values(x, shape).is_some_and(|v| within(v, bd.observation));
+            if !obs(robot, &[b, 9]) || !obs(spatial, &[b, s, D]) {
                 return false;
             }
             match values(visible, &[b]) {
@@ -176,6 +187,18 @@ pub fn expect_admit(c: &RolloutChunk, encoded: &[u8], signed: bool, version: u64
                 _ => return false,
             }
         }
+    }
+    let outcomes = ["success", "collision", "vehicle_collision", "timeout"];
+    let episode_ok = |e: &crowdnav_proto::EpisodeStats| {
+        let n = e.steps as f32;
+        outcomes.contains(&e.outcome.as_str())
+            && (1..=crowdnav_env::MAX_EPISODE_FRAMES as u32).contains(&e.steps)
+            && e.episode_return.abs() <= bd.reward * n
+            && (0.0..=bd.stride * n * 1.001).contains(&e.path_length_m)
+            && e.intrusion_steps <= e.steps
+    };
+    if !c.episodes.iter().all(episode_ok) {
+        return false;
     }
     if c.policy_version > version || version - c.policy_version > MAX_POLICY_LAG {
         return false;

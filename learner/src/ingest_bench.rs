@@ -98,7 +98,8 @@ fn synthetic_chunk(b: &IngestBench, hidden: usize) -> RolloutChunk {
         masks: Some(f(&[t + 1, n], 1.0)),
         timeouts: Some(f(&[t, n], 0.0)),
         next_values: Some(f(&[n], 0.5)),
-        hidden: Some(ramp(&[n, hidden])),
+        // A GRU state lies in [−1, 1].
+        hidden: Some(f(&[n, hidden], 0.5)),
         episodes: vec![],
         mac: Default::default(),
         bootstrap_robot: Some(ramp(&[n, crowdnav_env::ROBOT_WIDTH])),
@@ -164,17 +165,8 @@ pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
     }
 
     // The learner's ingest loop (as in `run.rs`), timed from the first admitted chunk.
-    let mut store = ReplayStore::new(AdmissionConfig {
-        steps: b.steps,
-        spatial_width: b.width,
-        max_slots: 60,
-        hidden: paper.hidden,
-        max_chunk_bytes: 64 << 20,
-        max_policy_lag: 0,
-        max_envs: 4096,
-        capacity: 64,
-        chunk_key: Some(key),
-    });
+    let env = crowdnav_env::EnvConfig::default();
+    let mut store = ReplayStore::new(AdmissionConfig::new(b.steps, b.width, paper.hidden, &env, 64 << 20, 0, 64, Some(key)));
     let mut start: Option<(Instant, u64)> = None;
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {

@@ -738,7 +738,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 3, dev);
         let mut r = crate::ppo_bench::recorded_chunk(&ppo.model.valid(), &pc, 0, 1, 3, 4);
-        r.rewards[5] = 3e38; // finite, as admission sees it; its square is not
+        r.rewards[5] = 3e38; // finite (admission bounds refuse it; this is the second line); its square is not
         let stats = ppo.update(&[r.clone()], 0);
         // Every epoch has the extreme sequence in one minibatch: that step, and only it, goes.
         assert_eq!(stats.skipped_minibatches, ppo.cfg.epochs, "{stats:?}");

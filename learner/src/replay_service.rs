@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use crowdnav_env::EnvConfig;
 use crowdnav_policy::PolicyConfig;
 use crowdnav_replay::{ReplayStats, ReplayStore};
 use crowdnav_transport::{Keys, ZenohConfig};
@@ -26,6 +27,8 @@ pub struct ReplayRun {
     pub run: String,
     pub steps: usize,
     pub policy: PolicyConfig,
+    /// The env the actors run: admission's value bounds come from it.
+    pub env: EnvConfig,
     pub settings: LearnerSettings,
     pub zenoh: ZenohConfig,
     pub chunk_key: Option<crowdnav_proto::ChunkKey>,
@@ -36,7 +39,7 @@ pub fn run(r: ReplayRun) -> anyhow::Result<ReplayStats> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let keys = Keys::new(&r.run)?;
     // Every version is inside the window: the learner checks it (see the module doc).
-    let mut limits = admission(&r.settings, r.steps, &r.policy, r.chunk_key.clone());
+    let mut limits = admission(&r.settings, r.steps, &r.policy, &r.env, r.chunk_key.clone());
     limits.max_policy_lag = u64::MAX;
     let mut store = ReplayStore::new(limits);
     store.set_version(u64::MAX / 2);

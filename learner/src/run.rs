@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use burn::tensor::{Bytes, Device};
+use crowdnav_env::EnvConfig;
 use crowdnav_policy::{PolicyConfig, PolicySpec};
 use crowdnav_proto::{EpisodeStats, Seal};
 use crowdnav_replay::{AdmissionConfig, ReplayStore};
@@ -132,18 +133,23 @@ impl LearnerSettings {
 }
 
 /// What the learner (and a standalone replay service) admits: the run's shapes and limits.
-pub fn admission(settings: &LearnerSettings, steps: usize, policy: &PolicyConfig, chunk_key: Option<crowdnav_proto::ChunkKey>) -> AdmissionConfig {
-    AdmissionConfig {
+pub fn admission(
+    settings: &LearnerSettings,
+    steps: usize,
+    policy: &PolicyConfig,
+    env: &EnvConfig,
+    chunk_key: Option<crowdnav_proto::ChunkKey>,
+) -> AdmissionConfig {
+    AdmissionConfig::new(
         steps,
-        spatial_width: policy.spatial_width,
-        max_slots: 60,
-        hidden: policy.hidden,
-        max_chunk_bytes: settings.max_chunk_bytes,
-        max_policy_lag: settings.max_policy_lag,
-        max_envs: 4096,
-        capacity: settings.ingest_capacity.max(1),
+        policy.spatial_width,
+        policy.hidden,
+        env,
+        settings.max_chunk_bytes,
+        settings.max_policy_lag,
+        settings.ingest_capacity,
         chunk_key,
-    }
+    )
 }
 
 /// Where rollout chunks come from: the zenoh subscriber, and the gRPC rollout service when it is
@@ -281,7 +287,7 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     if removed > 0 {
         tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
     }
-    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, r.chunk_key.clone()));
+    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, &r.spec.env, r.chunk_key.clone()));
     store.set_version(counters.version);
 
     let (session, broadcaster, subscriber) = rt.block_on(async {

@@ -1,14 +1,15 @@
 //! `crowdnav-replay`: where rollout chunks wait between the actors and the learner.
 //!
 //! Every chunk is decoded and checked before it is stored (admission): sizes, shapes, finite
-//! values, the policy-version lag, the sender's incarnation and sequence. A rejected chunk is
+//! values within the ranges the env and the policy can produce ([`ValueBounds`]), the
+//! policy-version lag, the sender's incarnation and sequence. A rejected chunk is
 //! counted by reason, logged once per sender and reason, and never reaches the optimizer. The
 //! store holds whole env sequences and hands the learner batches of them; its capacity is bounded,
 //! and a full store makes the ingest loop stop reading (the transport then pushes back on actors).
 
 use std::collections::{HashMap, HashSet, VecDeque};
 
-use crowdnav_env::ROBOT_WIDTH;
+use crowdnav_env::{EnvConfig, MAX_EPISODE_FRAMES, OBSERVATION_BOUND, Outcome, ROBOT_WIDTH};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, WireError, tensor};
 use serde::Serialize;
 
@@ -33,6 +34,76 @@ pub struct AdmissionConfig {
     pub capacity: usize,
     /// The run's shared key: when set, every chunk must carry a valid MAC under it.
     pub chunk_key: Option<crowdnav_proto::ChunkKey>,
+    /// The magnitudes an honest actor's values stay within.
+    pub bounds: ValueBounds,
+}
+
+impl AdmissionConfig {
+    /// The limits of a run: its rollout length, widths, env, and the learner's byte, lag and
+    /// queue limits. Slots and envs are capped at [`MAX_SLOTS`] and [`MAX_ENVS`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        steps: usize,
+        spatial_width: usize,
+        hidden: usize,
+        env: &EnvConfig,
+        max_chunk_bytes: usize,
+        max_policy_lag: u64,
+        capacity: usize,
+        chunk_key: Option<crowdnav_proto::ChunkKey>,
+    ) -> AdmissionConfig {
+        AdmissionConfig {
+            steps,
+            spatial_width,
+            max_slots: MAX_SLOTS,
+            hidden,
+            max_chunk_bytes,
+            max_policy_lag,
+            max_envs: MAX_ENVS,
+            capacity: capacity.max(1),
+            chunk_key,
+            bounds: ValueBounds::of(env),
+        }
+    }
+}
+
+/// Pedestrian slots a chunk may carry (the env observes at most `splits.max_pedestrians`, 60).
+pub const MAX_SLOTS: usize = 60;
+/// Envs one chunk may carry.
+pub const MAX_ENVS: usize = 4096;
+
+/// What a finite value may reach before it is refused as `out_of_range`: the env's own extremes
+/// for what the env produces, generous limits for the policy's outputs. A finite 3e38 reward
+/// would otherwise overflow the returns and turn every parameter into NaN.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValueBounds {
+    /// |reward| of one step: [`EnvConfig::reward_bound`].
+    pub reward: f32,
+    /// |feature| of an observation: [`OBSERVATION_BOUND`].
+    pub observation: f32,
+    /// |value estimate|: no return exceeds `reward` × [`MAX_EPISODE_FRAMES`].
+    pub value: f32,
+    /// |action| and |log-prob|: μ = tanh(·) lies in [−1, 1] and σ is the policy's own, so a
+    /// sampled action or its log-density beyond this is not the policy's.
+    pub policy_output: f32,
+    /// The GRU state is a convex mix of tanh outputs: |h| ≤ 1.
+    pub hidden: f32,
+    /// Path length of one step, m: v_pref · Δt.
+    pub stride: f32,
+}
+
+impl ValueBounds {
+    pub fn of(env: &EnvConfig) -> ValueBounds {
+        let reward = env.reward_bound();
+        ValueBounds {
+            reward: reward as f32,
+            observation: OBSERVATION_BOUND,
+            value: (reward * MAX_EPISODE_FRAMES as f64) as f32,
+            policy_output: 1e4,
+            hidden: 1.0,
+            stride: (env.robot.v_pref * env.time_step) as f32,
+        }
+    }
 }
 
 /// One admitted chunk, decoded into flat arrays (shapes in the proto's comments).
@@ -87,6 +158,8 @@ pub enum Reject {
     Malformed(String),
     #[error("non-finite value in `{0}`")]
     NonFinite(&'static str),
+    #[error("`{field}` holds {value}, beyond ±{bound}: no env or policy of this run produces it")]
+    OutOfRange { field: &'static str, value: f32, bound: f32 },
     #[error("policy version {version} is stale (learner at {current}, max lag {max_lag})")]
     Stale { version: u64, current: u64, max_lag: u64 },
     #[error("policy version {version} is ahead of the learner ({current})")]
@@ -110,6 +183,7 @@ impl Reject {
             Reject::Oversized { .. } => "oversized",
             Reject::Malformed(_) => "malformed",
             Reject::NonFinite(_) => "non_finite",
+            Reject::OutOfRange { .. } => "out_of_range",
             Reject::Stale { .. } => "stale",
             Reject::FromTheFuture { .. } => "future_version",
             Reject::OldIncarnation { .. } => "old_incarnation",
@@ -152,6 +226,35 @@ pub struct ReplayStore {
     senders: HashMap<String, Sender>,
     logged: HashSet<(String, &'static str)>,
     stats: ReplayStats,
+}
+
+/// Finished-episode reports feed the logs and the curves: each must be an episode this env can
+/// have run (a known outcome, a length within [`MAX_EPISODE_FRAMES`], a return, path and
+/// intrusion count that length allows).
+fn check_episodes(episodes: &[EpisodeStats], bd: &ValueBounds) -> Result<(), Reject> {
+    let out = |field, value: f32, bound: f32| Err(Reject::OutOfRange { field, value, bound });
+    for e in episodes {
+        if !Outcome::ALL.iter().any(|o| o.name() == e.outcome) {
+            let shown: String = e.outcome.chars().take(32).collect();
+            return Err(Reject::Malformed(format!("episode outcome `{shown}`, expected one of {:?}", Outcome::ALL.map(Outcome::name))));
+        }
+        let steps = e.steps as f32;
+        if e.steps == 0 || e.steps as usize > MAX_EPISODE_FRAMES {
+            return out("episodes.steps", steps, MAX_EPISODE_FRAMES as f32);
+        }
+        if !e.episode_return.is_finite() || e.episode_return.abs() > bd.reward * steps {
+            return out("episodes.episode_return", e.episode_return, bd.reward * steps);
+        }
+        // Rounded sums of f32 strides: a per-mille margin.
+        let path = bd.stride * steps * 1.001;
+        if !e.path_length_m.is_finite() || e.path_length_m < 0.0 || e.path_length_m > path {
+            return out("episodes.path_length_m", e.path_length_m, path);
+        }
+        if e.intrusion_steps > e.steps {
+            return out("episodes.intrusion_steps", e.intrusion_steps as f32, steps);
+        }
+    }
+    Ok(())
 }
 
 impl ReplayStore {
@@ -285,28 +388,35 @@ impl ReplayStore {
         };
         let none: &[f32] = &[];
         let boot = |f: fn(&BootstrapObs) -> &[f32]| r.bootstrap.as_ref().map_or(none, f);
-        let fields: [(&'static str, &[f32]); 14] = [
-            ("robot", &r.robot),
-            ("spatial", &r.spatial),
-            ("visible", &r.visible),
-            ("actions", &r.actions),
-            ("log_probs", &r.log_probs),
-            ("values", &r.values),
-            ("rewards", &r.rewards),
-            ("masks", &r.masks),
-            ("timeouts", &r.timeouts),
-            ("next_values", &r.next_values),
-            ("hidden", &r.hidden),
-            ("bootstrap_robot", boot(|o| &o.robot)),
-            ("bootstrap_spatial", boot(|o| &o.spatial)),
-            ("bootstrap_visible", boot(|o| &o.visible)),
+        let bd = self.cfg.bounds;
+        // Masks, timeouts and visible counts are checked for exact values below.
+        let fields: [(&'static str, &[f32], f32); 14] = [
+            ("robot", &r.robot, bd.observation),
+            ("spatial", &r.spatial, bd.observation),
+            ("visible", &r.visible, f32::MAX),
+            ("actions", &r.actions, bd.policy_output),
+            ("log_probs", &r.log_probs, bd.policy_output),
+            ("values", &r.values, bd.value),
+            ("rewards", &r.rewards, bd.reward),
+            ("masks", &r.masks, f32::MAX),
+            ("timeouts", &r.timeouts, f32::MAX),
+            ("next_values", &r.next_values, bd.value),
+            ("hidden", &r.hidden, bd.hidden),
+            ("bootstrap_robot", boot(|o| &o.robot), bd.observation),
+            ("bootstrap_spatial", boot(|o| &o.spatial), bd.observation),
+            ("bootstrap_visible", boot(|o| &o.visible), f32::MAX),
         ];
-        for (name, v) in fields {
+        for (name, v, bound) in fields {
             // Branch-free per block, so the compiler may vectorise it (an early-exit `any` cannot be).
             if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite())) {
                 return Err(Reject::NonFinite(name));
             }
+            if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & (x.abs() <= bound))) {
+                let value = v.iter().copied().find(|x| x.abs() > bound).unwrap_or_default();
+                return Err(Reject::OutOfRange { field: name, value, bound });
+            }
         }
+        check_episodes(&r.episodes, &bd)?;
         if r.visible.iter().chain(boot(|o| &o.visible)).any(|&n| n < 1.0 || n > slots as f32 || n.fract() != 0.0) {
             return Err(Reject::Malformed(format!("visible counts must be integers in 1..={slots}")));
         }

@@ -1,5 +1,7 @@
 use crowdnav_proto::{Message, RolloutChunk, Tensor};
 
+use crowdnav_env::EnvConfig;
+
 use super::*;
 
 const T: usize = 3;
@@ -17,6 +19,7 @@ fn cfg() -> AdmissionConfig {
         max_envs: 16,
         capacity: 4,
         chunk_key: None,
+        bounds: ValueBounds::of(&EnvConfig::default()),
     }
 }
 
@@ -112,6 +115,28 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
     let mut c = good.clone();
     c.bootstrap_robot = Some(Tensor::from_f32(&[2, 9], &[f32::INFINITY; 18]));
     cases.push((c, "non_finite"));
+    // Finite but beyond what the env or the policy produces: the 3e38-reward poisoning.
+    let mut c = good.clone();
+    c.rewards = Some(Tensor::from_f32(&[T, 2], &[1.0, 3e38, 0.0, 0.0, 0.0, 0.0]));
+    cases.push((c, "out_of_range"));
+    let mut c = good.clone();
+    c.hidden = Some(Tensor::from_f32(&[2, H], &[1.5; 2 * H]));
+    cases.push((c, "out_of_range"));
+    let mut c = good.clone();
+    c.bootstrap_spatial = Some(Tensor::from_f32(&[2, 2, D], &[2e4; 2 * 2 * D]));
+    cases.push((c, "out_of_range"));
+    let episode = EpisodeStats { scenario: 3, outcome: "success".into(), steps: 40, episode_return: 12.0, path_length_m: 60.0, intrusion_steps: 2 };
+    for (bad, kind) in [
+        (EpisodeStats { episode_return: 1e9, ..episode.clone() }, "out_of_range"),
+        (EpisodeStats { steps: 5000, ..episode.clone() }, "out_of_range"),
+        (EpisodeStats { path_length_m: 1e4, ..episode.clone() }, "out_of_range"),
+        (EpisodeStats { intrusion_steps: 41, ..episode.clone() }, "out_of_range"),
+        (EpisodeStats { outcome: "won".into(), ..episode.clone() }, "malformed"),
+    ] {
+        let mut c = good.clone();
+        c.episodes = vec![episode.clone(), bad];
+        cases.push((c, kind));
+    }
     cases.push((chunk("a", 1, 0, 1, 2), "stale"));
     cases.push((chunk("a", 1, 0, 3, 2), "future_version"));
     for (c, kind) in &cases {
@@ -125,9 +150,12 @@ fn every_kind_of_bad_chunk_is_rejected_and_counted() {
     let e = ReplayStore::new(small).admit_bytes("x", &good.encode_to_vec()).unwrap_err();
     assert_eq!(e.kind(), "oversized");
     assert!(s.is_empty(), "nothing bad was stored");
-    assert_eq!(s.stats().rejected["malformed"], 10);
+    assert_eq!(s.stats().rejected["malformed"], 11);
+    assert_eq!(s.stats().rejected["out_of_range"], 7);
     assert_eq!(s.stats().rejected["non_finite"], 2);
     assert_eq!(s.stats().rejected["stale"], 1);
+    let mut good = good;
+    good.episodes = vec![episode];
     admit(&mut s, &good).unwrap();
 }
 

@@ -39,6 +39,12 @@ pub struct ZenohConfig {
     pub connect: Vec<String>,
     /// Multicast scouting finds peers on the LAN; off by default (explicit endpoints only).
     pub multicast_scouting: bool,
+    /// Gossip scouting: peers tell each other the endpoints they know, and a peer connects to
+    /// every peer it hears of. Off by default, so that a process connects to the endpoints it is
+    /// given and to nothing a stranger announces; every topology here names its endpoints (a
+    /// router relays between the peers and clients connected to it). Routers keep zenoh's own
+    /// setting.
+    pub gossip: bool,
     /// A zenoh configuration file (JSON5, as `zenohd -c` reads it) the session starts from, for
     /// what these fields do not cover: TLS certificates, access control, buffer sizes. The fields
     /// above override its mode and multicast scouting, and its endpoints when they list any.
@@ -67,6 +73,7 @@ impl Default for ZenohConfig {
             listen: vec![],
             connect: vec![],
             multicast_scouting: false,
+            gossip: false,
             config_file: None,
             tx_queue_batches: 16,
             shared_memory: true,
@@ -134,6 +141,9 @@ impl ZenohConfig {
             set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
         }
         set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
+        if self.mode != "router" {
+            set(&mut c, "scouting/gossip/enabled", self.gossip.to_string())?;
+        }
         set(&mut c, "transport/link/tx/queue/size/data", self.tx_queue_batches.to_string())?;
         set(&mut c, "transport/link/rx/max_message_size", self.max_message_bytes.to_string())?;
         set(&mut c, "transport/shared_memory/enabled", self.shared_memory_in_use().to_string())?;
