@@ -77,7 +77,27 @@ impl Slot {
     }
 }
 
-/// N environments over the same scenario list.
+/// N environments over the same scenario list, stepped together on a thread pool. An env whose
+/// episode ends starts its next scenario at once; the step reports the finished episode.
+///
+/// ```no_run
+/// use crowdnav_env::{EnvConfig, Split, VecEnv};
+///
+/// let cfg = EnvConfig::default();
+/// let set = crowdnav_env::load_scenarios("../shared/data/hbs.csv".as_ref(), &cfg)?;
+/// let mut envs = VecEnv::new(&cfg, crowdnav_env::scenario_list(&set, Some(Split::Train)), None, 16, 2, 425)?;
+/// let full_speed_ahead = vec![[1.0, 0.0]; envs.len()];
+/// for _ in 0..100 {
+///     for (i, s) in envs.step(&full_speed_ahead).iter().enumerate() {
+///         if let Some(e) = &s.episode {
+///             println!("env {i}: scenario {} ended in {:?} after {} steps", e.scenario, e.outcome, e.steps);
+///         }
+///     }
+/// }
+/// let next_input = envs.env(0).observation();
+/// # let _ = next_input;
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct VecEnv {
     slots: Vec<Slot>,
     predictor: Option<Arc<dyn TrajectoryPredictor>>,

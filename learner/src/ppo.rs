@@ -288,6 +288,21 @@ struct Proximal {
 }
 
 /// The learner's network, optimiser and minibatch shuffle.
+///
+/// ```
+/// use burn::tensor::Device;
+/// use crowdnav_learner::ppo::{Ppo, PpoConfig};
+/// use crowdnav_learner::ppo_bench::recorded_chunk;
+/// use crowdnav_policy::PolicyConfig;
+///
+/// // The `fast` network over 42-wide (UAW-PCG) pedestrian rows, trained on the autodiff device.
+/// let mut ppo = Ppo::new(PpoConfig::default(), PolicyConfig::fast(42), 425, Device::flex().autodiff());
+/// // Two chunks of 4 envs × 30 steps, as actors would send them (admitted by a ReplayStore).
+/// let batch: Vec<_> = (0..2).map(|seed| recorded_chunk(&ppo.model, &ppo.policy_cfg, 0, seed, 4, 3)).collect();
+/// let stats = ppo.update(&batch, 0);
+/// assert_eq!(stats.samples, 2 * 4 * 30);
+/// assert!(stats.policy_loss.is_finite() && stats.skipped_minibatches == 0);
+/// ```
 pub struct Ppo {
     pub cfg: PpoConfig,
     pub policy_cfg: PolicyConfig,

@@ -217,7 +217,20 @@ struct Sender {
     last_sequence: Option<u64>,
 }
 
-/// The rollout store.
+/// The rollout store. The ingest loop hands it every received message as bytes, with where it
+/// came from; the learner takes whole env sequences out in batches.
+///
+/// ```
+/// use crowdnav_replay::{AdmissionConfig, ReplayStore};
+///
+/// // 30-step chunks of 42-wide pedestrian rows and a 128-wide GRU, sync mode, no run key.
+/// let limits = AdmissionConfig::new(30, 42, 128, &crowdnav_env::EnvConfig::default(), 64 << 20, 0, 8, None);
+/// let mut store = ReplayStore::new(limits);
+/// let refused = store.admit_bytes("crowdnav/run/rollouts/actor-0", b"not a chunk").unwrap_err();
+/// assert_eq!(refused.kind(), "malformed");
+/// assert_eq!(store.stats().rejected["malformed"], 1);
+/// assert!(store.take_batch(32).is_none(), "no batch until 32 env sequences are admitted");
+/// ```
 #[derive(Debug)]
 pub struct ReplayStore {
     cfg: AdmissionConfig,
