@@ -36,3 +36,39 @@ pub fn load_file(config: &PolicyConfig, path: &Path, device: &Device) -> anyhow:
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     from_bytes(config, &bytes, device).with_context(|| format!("in {}", path.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the network delivers to an actor may be anything: a cut, a flipped byte or junk is an
+    /// error, never a panic (a panic in the weights callback would take the actor down).
+    #[test]
+    fn damaged_weight_bytes_are_an_error_not_a_panic() {
+        let cfg = PolicyConfig::fast(2);
+        let device = Device::flex();
+        let good = to_bytes(&cfg.init(1, &device)).unwrap();
+        assert!(from_bytes(&cfg, &good, &device).is_ok());
+        let mut damaged: Vec<Vec<u8>> = vec![Vec::new(), vec![0; 64], vec![0xff; 4096]];
+        for cut in [1, 4, 8, 16, 64, 256, good.len() / 2, good.len() - 1] {
+            damaged.push(good[..cut].to_vec());
+        }
+        // Flips spread over the header (the first KiB, where the lengths and names are) and the data.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for i in 0..600 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let at = if i < 400 { (state as usize) % 1024.min(good.len()) } else { (state as usize) % good.len() };
+            let mut d = good.clone();
+            d[at] ^= 1 << (state >> 60) % 8;
+            damaged.push(d);
+        }
+        for (i, d) in damaged.iter().enumerate() {
+            let got = std::panic::catch_unwind(|| from_bytes(&cfg, d, &device).map(drop));
+            assert!(got.is_ok(), "case {i} ({} bytes) panicked", d.len());
+        }
+        let wrong_shape = PolicyConfig::fast(42);
+        assert!(from_bytes(&wrong_shape, &good, &device).is_err(), "a record of other widths must not load");
+    }
+}
