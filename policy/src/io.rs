@@ -61,7 +61,7 @@ mod tests {
             state ^= state << 17;
             let at = if i < 400 { (state as usize) % 1024.min(good.len()) } else { (state as usize) % good.len() };
             let mut d = good.clone();
-            d[at] ^= 1 << (state >> 60) % 8;
+            d[at] ^= 1 << ((state >> 60) % 8);
             damaged.push(d);
         }
         for (i, d) in damaged.iter().enumerate() {
