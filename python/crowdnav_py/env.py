@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -33,32 +31,10 @@ class CrowdNavEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": [], "render_fps": 2}
 
-    def __init__(
-        self,
-        split: str = "train",
-        prediction: str | None = None,
-        predictor: str | os.PathLike | None = None,
-        predictor_dropout: str | None = None,
-        predictor_seed: int = 0,
-        danger_penalty: str | None = None,
-        human_driver: bool | None = None,
-        config: str | os.PathLike | Mapping | None = None,
-        data_dir: str | os.PathLike | None = None,
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, render_mode: str | None = None, **spec: Any) -> None:
         if render_mode is not None:
             raise config_error("render_mode", f"{render_mode!r}: this env does not render (the `crowdnav render` CLI draws episodes)")
-        self.crowdnav_spec = make_spec(
-            split=split,
-            prediction=prediction,
-            predictor=predictor,
-            predictor_dropout=predictor_dropout,
-            predictor_seed=predictor_seed,
-            danger_penalty=danger_penalty,
-            human_driver=human_driver,
-            config=config,
-            data_dir=data_dir,
-        )
+        self.crowdnav_spec = make_spec(**spec)
         self.render_mode = None
         self.observation_space = observation_space(self.crowdnav_spec)
         self.action_space = action_space()

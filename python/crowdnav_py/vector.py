@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -32,7 +31,8 @@ class CrowdNavVectorEnv(VectorEnv):
     ``autoreset_mode``: ``NEXT_STEP`` (gymnasium's default: the step after an episode's end
     resets that env, ignoring its action, with reward 0), ``SAME_STEP`` (reset at once; the
     terminal observation and info in ``info["final_obs"]`` / ``info["final_info"]``) or
-    ``DISABLED`` (reset with ``reset(options={"reset_mask": mask})``).
+    ``DISABLED`` (reset with ``reset(options={"reset_mask": mask})``). The other keyword
+    arguments are those of :func:`crowdnav_py.make_spec`.
     """
 
     def __init__(
@@ -43,15 +43,7 @@ class CrowdNavVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         copy: bool = True,
         render_mode: str | None = None,
-        split: str = "train",
-        prediction: str | None = None,
-        predictor: str | os.PathLike | None = None,
-        predictor_dropout: str | None = None,
-        predictor_seed: int = 0,
-        danger_penalty: str | None = None,
-        human_driver: bool | None = None,
-        config: str | os.PathLike | Mapping | None = None,
-        data_dir: str | os.PathLike | None = None,
+        **spec: Any,
     ) -> None:
         super().__init__()
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -67,17 +59,7 @@ class CrowdNavVectorEnv(VectorEnv):
             raise config_error("autoreset_mode", f"{autoreset_mode!r} is not an AutoresetMode")
         if render_mode is not None:
             raise config_error("render_mode", f"{render_mode!r}: this env does not render (the `crowdnav render` CLI draws episodes)")
-        self.crowdnav_spec = make_spec(
-            split=split,
-            prediction=prediction,
-            predictor=predictor,
-            predictor_dropout=predictor_dropout,
-            predictor_seed=predictor_seed,
-            danger_penalty=danger_penalty,
-            human_driver=human_driver,
-            config=config,
-            data_dir=data_dir,
-        )
+        self.crowdnav_spec = make_spec(**spec)
         self.num_envs = int(num_envs)
         self.threads = 1 if threads is None else int(threads)
         self.copy = bool(copy)
