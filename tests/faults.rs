@@ -180,6 +180,19 @@ fn actors_die_with_a_killed_train_process_instead_of_living_on_as_orphans() {
     std::fs::remove_dir_all(dir).ok();
 }
 
+/// A zenoh peer that joins the learner at `port`, listens on a loopback port of its own and
+/// gossips: what any local process could start.
+async fn stranger(port: u16) -> crowdnav_transport::zenoh::Session {
+    let zc = crowdnav_transport::ZenohConfig {
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+        shared_memory: false,
+        gossip: true,
+        ..Default::default()
+    };
+    crowdnav_transport::open(&zc).await.unwrap()
+}
+
 /// A stranger on the network (a plain zenoh peer of the learner, no key) sends what the issue
 /// saw stop a run: `stop` on the control key, and a weights version whose SHA-256 is right but
 /// whose blob is junk. With the run's key set (as `config` does), control messages and weights
@@ -199,15 +212,8 @@ fn a_strangers_stop_and_junk_weights_stop_nothing() {
     let keys = crowdnav_transport::Keys::new(&format!("strangers-{}", std::process::id())).unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        // A listening peer: gossip brings the actor to it.
-        let zc = crowdnav_transport::ZenohConfig {
-            connect: vec![format!("tcp/127.0.0.1:{port}")],
-            listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
-            shared_memory: false,
-            gossip: true,
-            ..Default::default()
-        };
-        let s = crowdnav_transport::open(&zc).await.unwrap();
+        // A listening peer: gossip (on in this run) brings the actor to it.
+        let s = stranger(port).await;
         let junk = vec![7u8; 4096];
         for _ in 0..10 {
             tokio::time::sleep(Duration::from_millis(500)).await;
@@ -242,14 +248,7 @@ fn with_gossip_off_an_actor_never_connects_to_a_stranger() {
     let keys = crowdnav_transport::Keys::new(&format!("no-gossip-{}", std::process::id())).unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (heard, at) = rt.block_on(async {
-        let zc = crowdnav_transport::ZenohConfig {
-            connect: vec![format!("tcp/127.0.0.1:{port}")],
-            listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
-            shared_memory: false,
-            gossip: true,
-            ..Default::default()
-        };
-        let s = crowdnav_transport::open(&zc).await.unwrap();
+        let s = stranger(port).await;
         let rollouts = s.declare_subscriber(keys.all_rollouts()).await.unwrap();
         let at = last_version(&run);
         let (mut heard, deadline) = (0, Instant::now() + LIMIT);
