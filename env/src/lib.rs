@@ -30,7 +30,7 @@ pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
 pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};
 pub use scenario::{Scenario, ScenarioSet, Split};
 pub use sim::{Action, CrowdEnv, Observation, StepInfo, Transition};
-pub use vec_env::{VecEnv, VecStep};
+pub use vec_env::{ScenarioSchedule, VecEnv, VecStep};
 
 use std::sync::Arc;
 

@@ -31,11 +31,37 @@ pub struct VecStep {
     pub episode: Option<EpisodeRecord>,
 }
 
-struct Slot {
-    env: CrowdEnv,
+/// The order one env plays its scenarios in: a seeded permutation of the list, reshuffled when
+/// used up. Env `index` of a vector seeded with `seed` (the Python env uses index 0).
+#[derive(Debug, Clone)]
+pub struct ScenarioSchedule {
     order: Vec<usize>,
     cursor: usize,
     rng: ChaCha8Rng,
+}
+
+impl ScenarioSchedule {
+    pub fn new(len: usize, seed: u64, index: u64) -> ScenarioSchedule {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(index));
+        let mut order: Vec<usize> = (0..len).collect();
+        order.shuffle(&mut rng);
+        ScenarioSchedule { order, cursor: 0, rng }
+    }
+
+    /// The index (into the scenario list) of the next episode's scenario.
+    pub fn next_scenario(&mut self) -> usize {
+        if self.cursor == self.order.len() {
+            self.order.shuffle(&mut self.rng);
+            self.cursor = 0;
+        }
+        self.cursor += 1;
+        self.order[self.cursor - 1]
+    }
+}
+
+struct Slot {
+    env: CrowdEnv,
+    schedule: ScenarioSchedule,
     tracker: EpisodeTracker,
     /// The tracker of the episode that ended this step (its last reward is not final until the
     /// prediction phase).
@@ -48,15 +74,6 @@ struct Slot {
 }
 
 impl Slot {
-    fn next_scenario(&mut self) -> usize {
-        if self.cursor == self.order.len() {
-            self.order.shuffle(&mut self.rng);
-            self.cursor = 0;
-        }
-        self.cursor += 1;
-        self.order[self.cursor - 1]
-    }
-
     /// Records the finished transition in the episode tracker (once its reward is final).
     fn conclude(&mut self) {
         let t = self.pending.take().expect("stepped");
@@ -70,7 +87,7 @@ impl Slot {
 
     /// Resets to the next scenario; the previous episode's tracker moves to `finishing`.
     fn start_episode(&mut self) {
-        let index = self.next_scenario();
+        let index = self.schedule.next_scenario();
         self.env.begin_reset(index);
         let start = [self.env.robot().px, self.env.robot().py];
         self.finishing = Some(std::mem::replace(&mut self.tracker, EpisodeTracker::new(self.env.scenario().id, start)));
@@ -127,22 +144,9 @@ impl VecEnv {
         let mut slots = Vec::with_capacity(n);
         for i in 0..n {
             let env = CrowdEnv::new(cfg.clone(), scenarios.clone(), predictor.clone())?;
-            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i as u64));
-            let mut order: Vec<usize> = (0..scenarios.len()).collect();
-            order.shuffle(&mut rng);
+            let schedule = ScenarioSchedule::new(scenarios.len(), seed, i as u64);
             let tracker = EpisodeTracker::new(0, [0.0; 2]);
-            slots.push(Slot {
-                env,
-                order,
-                cursor: 0,
-                rng,
-                tracker,
-                finishing: None,
-                pending: None,
-                result: None,
-                terminal_pos: [0.0; 2],
-                forecasts: Vec::new(),
-            });
+            slots.push(Slot { env, schedule, tracker, finishing: None, pending: None, result: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
         }
         let predictor = slots[0].env.predictor().cloned();
         let mut v = VecEnv { slots, predictor, pool, results: Vec::with_capacity(n) };

@@ -10,14 +10,11 @@
 
 use std::sync::Arc;
 
-use crowdnav_env::{CrowdEnv, Observation, PedestrianForecast, StepInfo, TrajectoryPredictor, Transition};
+use crowdnav_env::{CrowdEnv, Observation, PedestrianForecast, ScenarioSchedule, StepInfo, TrajectoryPredictor, Transition};
 use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::errors::{config_error, guard, value_error};
@@ -54,32 +51,6 @@ enum Mode {
     Disabled,
 }
 
-/// The seeded scenario order of one env: a shuffled permutation of the list, reshuffled when
-/// used up. Seeded as `VecEnv` seeds env 0, so a seed gives the same order in both.
-struct Schedule {
-    order: Vec<usize>,
-    cursor: usize,
-    rng: ChaCha8Rng,
-}
-
-impl Schedule {
-    fn new(len: usize, seed: u64) -> Schedule {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let mut order: Vec<usize> = (0..len).collect();
-        order.shuffle(&mut rng);
-        Schedule { order, cursor: 0, rng }
-    }
-
-    fn next(&mut self) -> usize {
-        if self.cursor == self.order.len() {
-            self.order.shuffle(&mut self.rng);
-            self.cursor = 0;
-        }
-        self.cursor += 1;
-        self.order[self.cursor - 1]
-    }
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum State {
     /// Never reset: it cannot step.
@@ -91,7 +62,7 @@ enum State {
 
 struct Slot {
     env: CrowdEnv,
-    schedule: Schedule,
+    schedule: ScenarioSchedule,
     state: State,
     forecasts: Vec<PedestrianForecast>,
     // What this call did:
@@ -402,7 +373,7 @@ impl VecCore {
             s.step_scenario = s.env.scenario().id;
             match s.state {
                 State::Over if mode == Mode::NextStep => {
-                    let next = s.schedule.next();
+                    let next = s.schedule.next_scenario();
                     s.reset_to(next);
                     s.state = State::Running;
                 }
@@ -424,7 +395,7 @@ impl VecCore {
             for_each_slot(self.pool.as_ref(), &mut self.slots, |_, s| {
                 if s.state == State::Over {
                     s.final_obs = Some(s.env.observation().clone());
-                    let next = s.schedule.next();
+                    let next = s.schedule.next_scenario();
                     // Keep the terminal transition: reset_to only touches the env.
                     s.reset_to(next);
                     s.state = State::Running;
@@ -481,7 +452,7 @@ impl VecCore {
                 let env = CrowdEnv::new(s.cfg.clone(), s.scenarios.clone(), s.predictor.clone()).map_err(crate::errors::from_env_config)?;
                 slots.push(Slot {
                     env,
-                    schedule: Schedule::new(s.scenarios.len(), seed),
+                    schedule: ScenarioSchedule::new(s.scenarios.len(), seed, 0),
                     state: State::Fresh,
                     forecasts: Vec::new(),
                     observe: false,
@@ -578,9 +549,9 @@ impl VecCore {
                         return;
                     }
                     if let Some(seed) = seeds[i] {
-                        s.schedule = Schedule::new(len, seed);
+                        s.schedule = ScenarioSchedule::new(len, seed, 0);
                     }
-                    let next = index[i].unwrap_or_else(|| s.schedule.next());
+                    let next = index[i].unwrap_or_else(|| s.schedule.next_scenario());
                     s.reset_to(next);
                     s.step_scenario = s.env.scenario().id;
                     s.state = State::Running;

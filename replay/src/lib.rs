@@ -420,11 +420,12 @@ impl ReplayStore {
             ("bootstrap_visible", boot(|o| &o.visible), f32::MAX),
         ];
         for (name, v, bound) in fields {
-            // Branch-free per block, so the compiler may vectorise it (an early-exit `any` cannot be).
-            if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite())) {
-                return Err(Reject::NonFinite(name));
-            }
+            // One branch-free pass per block, so the compiler may vectorise it (an early-exit `any`
+            // cannot be): NaN and ±inf fail `|x| <= bound` too; which one it was is sorted out after.
             if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & (x.abs() <= bound))) {
+                if !v.iter().all(|x| x.is_finite()) {
+                    return Err(Reject::NonFinite(name));
+                }
                 let value = v.iter().copied().find(|x| x.abs() > bound).unwrap_or_default();
                 return Err(Reject::OutOfRange { field: name, value, bound });
             }
