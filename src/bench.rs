@@ -21,7 +21,7 @@ pub enum Command {
     Train(TrainBenchArgs),
     /// PCG / UAW-PCG inference time per env step: faithful (one env, every pedestrian every
     /// step), worst case (60 pedestrians) and amortised over a batched training rollout.
-    Predictor(crowdnav_predictor::cli::BenchArgs),
+    Predictor(crate::predictor::BenchArgs),
     /// The learner's ingest over real zenoh sessions on loopback: synthetic actors publish signed
     /// `uaw_pcg_pred`-sized rollout chunks flat out, the learner decodes, verifies, admits and
     /// batches them; then the `paper` network's weights are broadcast to N actor sessions.
@@ -151,7 +151,7 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
         Command::Env(args) => bench_env(args, data),
         Command::Mpc(args) => bench_mpc(args, data),
         Command::Train(args) => bench_train(args, data),
-        Command::Predictor(args) => crowdnav_predictor::cli::run_bench(args.with_data_dir(data)),
+        Command::Predictor(args) => crate::predictor::run_bench(args.with_data_dir(data)),
         Command::Ingest(args) => bench_ingest(args),
         Command::Ppo(args) => bench_ppo(args),
     }

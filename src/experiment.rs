@@ -20,11 +20,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, ensure};
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
-use tiny_skia::{Color, Pixmap};
 
+use crate::chart::{Band, Interval, LegendAt, Line, Panel, intervals_png, panels_png};
 use crate::eval::{Built, PlannerArg, PlannerArgs, PredictionArg};
 use crate::output::Format;
-use crate::render::{ALERT, Canvas, GOAL, INK, PLAN, Rgb, SIGMA, WARN, write_atomic};
+use crate::render::{ALERT, GOAL, INK, PLAN, Rgb, SIGMA, WARN, write_atomic};
 use crate::scenarios::SplitArg;
 use crate::validate;
 
@@ -595,6 +595,7 @@ struct PathLength {
     ci95_m: f64,
     /// Against the human driver's episodes (none for the driver itself or below 2 episodes).
     welch_vs_human: Option<crate::stats::Welch>,
+    human_driver: bool,
 }
 
 /// `path_length_m` of the successful episodes of one `test_episodes.csv`.
@@ -639,7 +640,8 @@ fn path_lengths(e: &Experiment, results: &Path) -> anyhow::Result<Vec<PathLength
         .map(|(label, v, is_human)| {
             let (mean, sd, n) = crate::stats::describe(&v);
             let welch = human.as_ref().filter(|_| !is_human).map(|h| crate::stats::welch(&v, h));
-            PathLength { label, episodes: n, mean_m: mean, ci95_m: crate::stats::t_975(n as f64 - 1.0) * sd / (n as f64).sqrt(), welch_vs_human: welch }
+            let ci95_m = crate::stats::t_975(n as f64 - 1.0) * sd / (n as f64).sqrt();
+            PathLength { label, episodes: n, mean_m: mean, ci95_m, welch_vs_human: welch, human_driver: is_human }
         })
         .collect())
 }
@@ -658,33 +660,13 @@ fn path_length_md(paths: &[PathLength]) -> String {
     s
 }
 
-/// The path-length figure: one row per model, the mean as a dot and its 95 % CI as a bar.
+/// The path-length figure: one row per model, the mean and its 95 % CI, the human driver's mean
+/// as a reference line.
 fn path_length_png(paths: &[PathLength], results: &Path) -> anyhow::Result<PathBuf> {
-    let (w, row_h, left) = (1100u32, 28.0f32, 420.0f32);
-    let h = (80.0 + row_h * paths.len() as f32) as u32;
-    let mut cv = Canvas { pm: Pixmap::new(w, h).expect("non-zero size"), k: 1.0 };
-    cv.pm.fill(Color::WHITE);
-    let lo = paths.iter().map(|p| p.mean_m - p.ci95_m).fold(f64::INFINITY, f64::min).floor() - 1.0;
-    let hi = paths.iter().map(|p| p.mean_m + p.ci95_m).fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
-    let (px0, pw) = (left, w as f32 - left - 30.0);
-    let x = |v: f64| px0 + pw * ((v - lo) / (hi - lo)) as f32;
-    cv.text(10, 8, "path length of successful test episodes: mean and 95% CI (m)", 2, INK);
-    let axis_y = 40.0 + row_h * paths.len() as f32;
-    cv.fill_rect(px0, axis_y, pw, 1.0, INK);
-    let mut tick = lo.ceil();
-    while tick <= hi {
-        cv.fill_rect(x(tick), 40.0, 1.0, axis_y - 40.0, crate::render::GRID);
-        cv.text(x(tick) as i32 - 8, axis_y as i32 + 6, &format!("{tick:.0}"), 1, INK);
-        tick += if hi - lo > 20.0 { 5.0 } else { 1.0 };
-    }
-    for (i, p) in paths.iter().enumerate() {
-        let y = 40.0 + row_h * (i as f32 + 0.5);
-        cv.text(10, y as i32 - 4, &p.label, 1, INK);
-        cv.fill_rect(x(p.mean_m - p.ci95_m), y - 1.0, x(p.mean_m + p.ci95_m) - x(p.mean_m - p.ci95_m), 3.0, SIGMA);
-        cv.fill_circle((x(p.mean_m), y + 0.5), 5.0, INK, 1.0);
-    }
+    let rows: Vec<Interval> = paths.iter().map(|p| Interval { label: &p.label, mean: p.mean_m, half_width: p.ci95_m }).collect();
+    let human = paths.iter().find(|p| p.human_driver).map(|p| ("human driver's mean", p.mean_m));
+    let png = intervals_png("path length of successful test episodes (seeds pooled)", "path length (m)", &rows, human)?;
     let out = results.join("path_length.png");
-    let png = cv.pm.encode_png().context("PNG encoding failed")?;
     write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
     Ok(out)
 }
@@ -741,7 +723,10 @@ fn table_md(e: &Experiment, rows: &[TableRow]) -> String {
 }
 
 /// Mean over seeds at each x and the min–max band, for series that share their x points.
-fn over_seeds(series: &[Vec<(f64, f64)>]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+/// x, then the mean, min and max over seeds at each x.
+type Curve = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
+
+fn over_seeds(series: &[Vec<(f64, f64)>]) -> Curve {
     let mut xs: Vec<f64> = series.iter().flat_map(|s| s.iter().map(|p| p.0)).collect();
     xs.sort_by(f64::total_cmp);
     xs.dedup();
@@ -755,9 +740,25 @@ fn over_seeds(series: &[Vec<(f64, f64)>]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<
     (xs, mean, lo, hi)
 }
 
+/// Each run's colour, by its place in the experiment file.
+const RUN_COLOURS: [Rgb; 7] = [INK, SIGMA, GOAL, ALERT, PLAN, WARN, Rgb(0, 150, 160)];
+
+/// Success rates of runs `(index, name, curve)`: the mean over seeds with the min–max band.
+fn seed_band_panel<'a>(title: &'a str, curves: &[(usize, &'a str, &'a Curve)]) -> Panel<'a> {
+    let colour = |i: usize| RUN_COLOURS[i % RUN_COLOURS.len()];
+    Panel {
+        title,
+        x_label: "env steps",
+        y_label: "success rate",
+        lines: curves.iter().map(|&(i, name, c)| Line { name, xs: &c.0, ys: &c.1, colour: colour(i) }).collect(),
+        bands: curves.iter().map(|&(i, _, c)| Band { xs: &c.0, lo: &c.2, hi: &c.3, colour: colour(i) }).collect(),
+        y_range: Some((0.0, 1.0)),
+        legend: LegendAt::LowerRight,
+    }
+}
+
 /// Validation success and training success per run, mean over seeds with the min–max band.
 fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
-    const COLOURS: [Rgb; 7] = [INK, SIGMA, GOAL, ALERT, PLAN, WARN, Rgb(0, 150, 160)];
     // Runs without a finished seed are left out; each run keeps its colour by its place in the file.
     let mut val = Vec::new();
     let mut train = Vec::new();
@@ -789,19 +790,17 @@ fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
         val.push((k, r.label.clone().unwrap_or_else(|| r.name.clone()), over_seeds(&v)));
         train.push((k, over_seeds(&t)));
     }
-    let (w, h) = (1200u32, 560u32);
-    let mut cv = Canvas { pm: Pixmap::new(w, h).expect("non-zero size"), k: 1.0 };
-    cv.pm.fill(Color::WHITE);
-    let hw = w as f32 / 2.0;
-    let colour = |i: usize| COLOURS[i % COLOURS.len()];
-    let vs: Vec<crate::plot::Series> = val.iter().map(|(i, name, c)| (name.as_str(), c.0.as_slice(), c.1.as_slice(), colour(*i))).collect();
-    let vb: Vec<crate::plot::Band> = val.iter().map(|(i, _, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(*i))).collect();
-    crate::plot::panel(&mut cv, (0.0, 0.0, hw, h as f32), "validation success, seed band", &vs, &vb);
-    let ts: Vec<crate::plot::Series> = train.iter().map(|(i, c)| ("", c.0.as_slice(), c.1.as_slice(), colour(*i))).collect();
-    let tb: Vec<crate::plot::Band> = train.iter().map(|(i, c)| (c.0.as_slice(), c.2.as_slice(), c.3.as_slice(), colour(*i))).collect();
-    crate::plot::panel(&mut cv, (hw, 0.0, hw, h as f32), "training success, seed band", &ts, &tb);
+    let val: Vec<(usize, &str, &Curve)> = val.iter().map(|(i, name, c)| (*i, name.as_str(), c)).collect();
+    let train: Vec<(usize, &str, &Curve)> = train.iter().map(|(i, c)| (*i, "", c)).collect();
+    let png = panels_png(
+        (1400, 620),
+        2,
+        &[
+            seed_band_panel("validation success (deterministic policy), mean and seed range", &val),
+            seed_band_panel("training success (last 100 episodes), mean and seed range", &train),
+        ],
+    )?;
     let out = results.join("curves.png");
-    let png = cv.pm.encode_png().context("PNG encoding failed")?;
     write_atomic(&out, |f| Ok(f.write_all(&png)?))?;
     Ok(out)
 }

@@ -2,13 +2,15 @@
 //! this file only parses arguments and dispatches.
 
 mod bench;
+mod chart;
 mod config;
 mod data;
 mod eval;
 mod experiment;
+mod font;
 mod output;
 mod plot;
-mod predictor_figure;
+mod predictor;
 mod pretrained;
 mod remote;
 mod render;
@@ -117,12 +119,12 @@ enum Command {
 #[derive(Subcommand, Debug)]
 enum PredictorCommand {
     #[command(flatten)]
-    Model(crowdnav_predictor::cli::PredictorCommand),
+    Model(predictor::PredictorCommand),
     /// Draw two predictors on one test window (the paper's PCG vs UAW-PCG figure): observed and
     /// true paths, predicted means and 1σ ellipses, on axes in metres.
     ///
     /// Example: crowdnav predictor render --window 412 --out pcg_vs_uaw.png
-    Render(predictor_figure::Args),
+    Render(predictor::figure::Args),
 }
 
 fn main() {
@@ -155,8 +157,8 @@ fn main() {
         Command::Checkpoints(a) => remote::serve(a),
         Command::Checkpoint(c) => remote::checkpoint(c),
         Command::Status(a) => remote::status(a),
-        Command::Predictor(PredictorCommand::Model(c)) => crowdnav_predictor::cli::run(c.with_data_dir(data)),
-        Command::Predictor(PredictorCommand::Render(a)) => predictor_figure::run(a, data),
+        Command::Predictor(PredictorCommand::Model(c)) => predictor::run(c.with_data_dir(data)),
+        Command::Predictor(PredictorCommand::Render(a)) => predictor::figure::run(a, data),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

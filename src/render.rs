@@ -13,7 +13,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use crowdnav_env::{CrowdEnv, HISTORY, Planner, StepInfo, run_episode};
-use tiny_skia::{Color, FillRule, LineCap, Paint, PathBuilder, Pixmap, PremultipliedColorU8, Stroke, StrokeDash, Transform};
+use tiny_skia::{Color, FillRule, LineCap, Paint, PathBuilder, Pixmap, Stroke, StrokeDash, Transform};
 
 use crate::config::load_scenarios;
 use crate::eval::{Built, PlannerArgs};
@@ -393,6 +393,18 @@ impl Ellipse {
         let angle = if rad == 0.0 { 0.0 } else { 0.5 * (2.0 * b).atan2(a - d) };
         Ellipse { major: l1.max(0.0).sqrt() as f32, minor: l2.max(0.0).sqrt() as f32, angle: angle as f32 }
     }
+
+    /// `n` points around the ellipse centred at `centre` (world coordinates), closed.
+    pub(crate) fn outline(&self, centre: [f32; 2], n: usize) -> Vec<(f64, f64)> {
+        let (s, c) = (self.angle as f64).sin_cos();
+        (0..=n)
+            .map(|k| {
+                let t = std::f64::consts::TAU * k as f64 / n as f64;
+                let (u, v) = (self.major as f64 * t.cos(), self.minor as f64 * t.sin());
+                (centre[0] as f64 + c * u - s * v, centre[1] as f64 + s * u + c * v)
+            })
+            .collect()
+    }
 }
 
 /// The fixed world-to-pixel mapping of an episode: equal x/y scale, y up, the map starting at
@@ -556,35 +568,9 @@ impl Canvas {
         }
     }
 
-    /// 8×8 glyphs scaled by `scale`, top-left at (x, y); pixels are set directly (no blending).
-    pub(crate) fn text(&mut self, x: i32, y: i32, s: &str, scale: u32, c: Rgb) {
-        let (w, h) = (self.pm.width() as i32, self.pm.height() as i32);
-        let colour = PremultipliedColorU8::from_rgba(c.0, c.1, c.2, 255).expect("opaque");
-        let sc = scale as i32;
-        let pixels = self.pm.pixels_mut();
-        for (n, ch) in s.chars().enumerate() {
-            let glyph = font8x8::legacy::BASIC_LEGACY[if ch.is_ascii() { ch as usize } else { b'?' as usize }];
-            let gx = x + n as i32 * 8 * sc;
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8 {
-                    if bits >> col & 1 == 0 {
-                        continue;
-                    }
-                    for dy in 0..sc {
-                        let py = y + row as i32 * sc + dy;
-                        if py < 0 || py >= h {
-                            continue;
-                        }
-                        for dx in 0..sc {
-                            let px = gx + col * sc + dx;
-                            if px >= 0 && px < w {
-                                pixels[(py * w + px) as usize] = colour;
-                            }
-                        }
-                    }
-                }
-            }
-        }
+    /// `s` at `px` pixels per em, top-left at (x, y), in the embedded vector font.
+    pub(crate) fn text(&mut self, x: f32, y: f32, s: &str, px: f32, c: Rgb) {
+        crate::font::draw_text(&mut self.pm, x, y, s, px, c);
     }
 }
 
@@ -636,6 +622,11 @@ struct Layout {
 }
 
 const HEADER_LINES: u32 = 3;
+/// Text size and line height per text-scale unit (the unit is 8 px of cap-to-baseline room).
+const LINE_PER_SCALE: u32 = 12;
+fn text_px(scale: u32) -> f32 {
+    10.0 * scale as f32
+}
 /// Characters the header and legend are sized for.
 const TEXT_COLUMNS: u32 = 48;
 /// Metres of map around the AV path, start and goal.
@@ -653,7 +644,7 @@ impl Layout {
         let width = view.width;
         // 2× glyphs at 800 px, smaller when the map is narrow.
         let text_scale = ((size as f32 / 400.0).round() as u32).min(width / (8 * TEXT_COLUMNS)).max(1);
-        let line = 11 * text_scale;
+        let line = LINE_PER_SCALE * text_scale;
         let header = HEADER_LINES * line + 6 * text_scale;
         view.top = header;
         // Legend: flowing entries under the map.
@@ -673,7 +664,7 @@ impl Layout {
         let (mut x, mut y) = (pad, (header + view.height) as i32 + pad);
         let mut legend = Vec::new();
         for s in symbols {
-            let w = sym_w + 4 * text_scale as i32 + s.label().len() as i32 * 8 * text_scale as i32;
+            let w = sym_w + 4 * text_scale as i32 + crate::font::text_width(s.label(), text_px(text_scale)).ceil() as i32;
             if x > pad && x + w > width as i32 - pad {
                 x = pad;
                 y += line as i32 + 2 * text_scale as i32;
@@ -800,7 +791,7 @@ fn render(ep: &Episode, layout: &Layout, step: usize) -> Pixmap {
 
     // Header.
     let ts = layout.text_scale;
-    let line = 11 * ts as i32;
+    let line = (LINE_PER_SCALE * ts) as i32;
     cv.fill_rect(0.0, 0.0, layout.width as f32, layout.header as f32, PANEL);
     let info = match f.info {
         None => "reset".to_string(),
@@ -819,7 +810,7 @@ fn render(ep: &Episode, layout: &Layout, step: usize) -> Pixmap {
             Some(i) if n == 2 && i != "Nothing" => ALERT_TEXT,
             _ => INK,
         };
-        cv.text(pad, pad + n as i32 * line, l, ts, colour);
+        cv.text(pad as f32, (pad + n as i32 * line) as f32, l, text_px(ts), colour);
     }
 
     // Legend.
@@ -853,7 +844,7 @@ fn render(ep: &Episode, layout: &Layout, step: usize) -> Pixmap {
             Symbol::Sigma => cv.stroke_ellipse(c, 8.0 * k, 4.0 * k, 0.4, SIGMA, 1.0),
             Symbol::Grid => cv.fill_rect(x0, c.1 - 0.5, x1 - x0, 1.0, Rgb(190, 190, 190)),
         }
-        cv.text(x + sym_w as i32 + 4 * ts as i32, y, s.label(), ts, INK);
+        cv.text(x as f32 + sym_w + 4.0 * ts as f32, y as f32 - 2.0 * ts as f32, s.label(), text_px(ts), INK);
     }
     cv.pm
 }
@@ -1118,21 +1109,6 @@ mod tests {
         };
         assert!(near([12.0 + 4.0 * cs, -4.0 + 4.0 * sn]) && near([12.0 - 4.0 * cs, -4.0 - 4.0 * sn]));
         assert!(!near([12.0 + 3.0 * cs, -4.0 - 3.0 * sn]) && !near([16.0, -4.0]));
-    }
-
-    #[test]
-    fn text_sets_glyph_pixels() {
-        let mut cv = Canvas { pm: Pixmap::new(40, 20).unwrap(), k: 1.0 };
-        cv.pm.fill(Color::WHITE);
-        cv.text(0, 0, "I", 2, INK);
-        let dark = cv.pm.pixels().iter().filter(|p| p.red() == INK.0).count();
-        let lit: u32 = font8x8::legacy::BASIC_LEGACY[b'I' as usize].iter().map(|r| r.count_ones()).sum();
-        assert!(lit > 8);
-        assert_eq!(dark, lit as usize * 4);
-        // The top bar of 'I' (0x1E: columns 1-4) at scale 2; nothing past the 8-column cell.
-        let at = |x: u32, y: u32| cv.pm.pixel(x, y).unwrap().red() == INK.0;
-        assert!(at(2, 0) && at(3, 1) && at(9, 0) && !at(0, 0) && !at(11, 0));
-        assert!(cv.pm.pixels().iter().enumerate().all(|(i, p)| p.red() != INK.0 || i % 40 < 16));
     }
 
     #[test]

@@ -8,11 +8,10 @@
 //! * [`model`] + [`train`]: the burn model (import of the published weights, training);
 //! * [`metrics`]: ADE, FDE, NLL, ΔESV; [`eval`]: Table II evaluation;
 //! * [`env_predictor`] + [`cache`]: the simulator's `inferred` mode with exact caching;
-//! * [`cli`]: `crowdnav predictor train|eval` and `crowdnav bench predictor`.
+//! * `crowdnav predictor train|eval` and `crowdnav bench predictor` live in the binary (`src/predictor/`).
 
 pub mod bench;
 pub mod cache;
-pub mod cli;
 pub mod data;
 pub mod env_predictor;
 pub mod eval;
@@ -20,7 +19,6 @@ pub mod fast;
 pub mod grid;
 pub mod metrics;
 pub mod model;
-pub mod plot;
 pub mod rollout;
 pub mod spec;
 pub mod train;

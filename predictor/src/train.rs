@@ -109,9 +109,6 @@ impl TrainConfig {
     pub fn curve_csv(&self) -> PathBuf {
         self.out.with_extension("loss.csv")
     }
-    pub fn curve_png(&self) -> PathBuf {
-        self.out.with_extension("loss.png")
-    }
 }
 
 /// One epoch's record (also a row of the loss-curve CSV).
@@ -354,7 +351,7 @@ pub fn train(
             tracing::warn!("optimizer state not saved: {e}");
         }
         std::fs::write(ckpt.join("state.json"), serde_json::to_string_pretty(&state)?)?;
-        write_curve(&state.history, &cfg.curve_csv(), &cfg.curve_png())?;
+        write_curve(&state.history, &cfg.curve_csv())?;
         on_epoch(&rec, best);
     }
     Ok(state.history)
@@ -374,14 +371,14 @@ fn load_model_checkpoint(path: &Path, device: &Device) -> anyhow::Result<PcgMode
     Ok(model)
 }
 
-/// The loss curve as CSV and PNG.
-pub fn write_curve(history: &[EpochRecord], csv: &Path, png: &Path) -> anyhow::Result<()> {
+/// The loss curve as CSV (`crowdnav predictor train` draws it after every epoch).
+pub fn write_curve(history: &[EpochRecord], csv: &Path) -> anyhow::Result<()> {
     let mut f = std::fs::File::create(csv)?;
     writeln!(f, "epoch,train_loss,val_ade,val_fde,val_nll,seconds,lr")?;
     for r in history {
         writeln!(f, "{},{:.6},{:.6},{:.6},{:.6},{:.2},{:e}", r.epoch, r.train_loss, r.val_ade, r.val_fde, r.val_nll, r.seconds, r.lr)?;
     }
-    crate::plot::loss_png(history, png)
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,26 +1,28 @@
-//! `crowdnav predictor train|eval` and `crowdnav bench predictor`, as clap pieces the binary
-//! mounts: [`PredictorCommand`] (a subcommand enum) with [`run`], and [`BenchArgs`] with [`run_bench`].
+//! `crowdnav predictor train|eval|render` and `crowdnav bench predictor`: the command line of
+//! `crowdnav-predictor` ([`PredictorCommand`] with [`run`], [`BenchArgs`] with [`run_bench`]) and
+//! its pictures ([`figure`]: the predictor figure; the loss curve through [`crate::chart`]).
 
+pub mod figure;
+
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
+use crowdnav_predictor::data::{WindowSet, WindowSplit};
+use crowdnav_predictor::eval::{EvalResult, evaluate};
+use crowdnav_predictor::fast::FastNet;
+use crowdnav_predictor::grid::Inside;
+use crowdnav_predictor::metrics::Metrics;
+use crowdnav_predictor::rollout::DropoutMode;
+use crowdnav_predictor::train::{LossKind, LrSchedule, OptimizerKind, TrainConfig};
+use crowdnav_predictor::weights::{Params, Pretrained};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
-use crate::data::{WindowSet, WindowSplit};
-use crate::eval::{EvalResult, evaluate};
-use crate::fast::FastNet;
-use crate::grid::Inside;
-use crate::metrics::Metrics;
-use crate::rollout::DropoutMode;
-use crate::train::{LossKind, LrSchedule, OptimizerKind, TrainConfig};
-use crate::weights::{Params, Pretrained};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Format {
-    Table,
-    Json,
-}
+use crate::chart::{LegendAt, Line, Panel, panels_png};
+use crate::output::Format;
+use crate::render::{ALERT, SIGMA};
 
 #[derive(Debug, Subcommand)]
 pub enum PredictorCommand {
@@ -64,7 +66,7 @@ pub struct TrainArgs {
     pub no_dropout: bool,
     /// W of the UAW-PCG loss NLL + W·Mahalanobis (the paper's 10). A larger W widens the
     /// predicted covariances (more points inside 1σ and 2σ than a Gaussian would put there).
-    #[arg(long, default_value_t = crate::train::MD_WEIGHT)]
+    #[arg(long, default_value_t = crowdnav_predictor::train::MD_WEIGHT)]
     pub md_weight: f64,
     /// Data directory holding hbs.csv: not a flag of its own, the front end's global `--data`
     /// (see [`PredictorCommand::with_data_dir`]); None uses the usual lookup.
@@ -191,7 +193,7 @@ fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let n_batches = set.train.len() / cfg.batch;
     let bar = ProgressBar::new((cfg.epochs * n_batches) as u64);
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} batches  epoch {msg}").unwrap().progress_chars("=> "));
-    let history = crate::train::train(
+    let history = crowdnav_predictor::train::train(
         &set,
         &cfg,
         |epoch, b, n, loss| {
@@ -211,14 +213,46 @@ fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 rec.seconds,
                 if best { "  (best)" } else { "" }
             ));
+            if let Err(e) = loss_png(&cfg.curve_csv(), &curve_png(&cfg)) {
+                tracing::warn!("loss curve not drawn: {e:#}");
+            }
         },
     )?;
     bar.finish_and_clear();
     if let Some(best) = history.iter().min_by(|a, b| a.val_ade.total_cmp(&b.val_ade)) {
         println!("best epoch {} (validation ADE {:.4}) written to {}", best.epoch, best.val_ade, cfg.out.display());
     }
-    println!("loss curve: {} and {}", cfg.curve_csv().display(), cfg.curve_png().display());
+    println!("loss curve: {} and {}", cfg.curve_csv().display(), curve_png(&cfg).display());
     Ok(())
+}
+
+fn curve_png(cfg: &TrainConfig) -> PathBuf {
+    cfg.out.with_extension("loss.png")
+}
+
+/// The loss curve of a training run from its CSV: training loss and validation ADE per epoch.
+fn loss_png(csv: &Path, png: &Path) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(csv).with_context(|| format!("cannot read {}", csv.display()))?;
+    let (mut epoch, mut loss, mut ade) = (vec![], vec![], vec![]);
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let cells: Vec<f64> =
+            line.split(',').take(3).map(str::parse).collect::<Result<_, _>>().with_context(|| format!("{}:{}: not a number", csv.display(), i + 1))?;
+        anyhow::ensure!(cells.len() == 3, "{}:{}: expected epoch,train_loss,val_ade,…", csv.display(), i + 1);
+        epoch.push(cells[0]);
+        loss.push(cells[1]);
+        ade.push(cells[2]);
+    }
+    let panel = |title, y_label, ys, colour| Panel {
+        title,
+        x_label: "epoch",
+        y_label,
+        lines: vec![Line { name: "", xs: &epoch, ys, colour }],
+        bands: vec![],
+        y_range: None,
+        legend: LegendAt::UpperRight,
+    };
+    let bytes = panels_png((1200, 460), 2, &[panel("training loss", "loss", &loss, ALERT), panel("validation ADE", "ADE (m)", &ade, SIGMA)])?;
+    crate::render::write_atomic(png, |f| Ok(f.write_all(&bytes)?))
 }
 
 fn metrics_json(m: &Metrics) -> serde_json::Value {
@@ -312,7 +346,7 @@ fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
 /// Runs `crowdnav bench predictor`.
 pub fn run_bench(a: BenchArgs) -> anyhow::Result<()> {
     let dir = data_dir(a.data.as_deref())?;
-    let r = crate::bench::run(&dir, a.predictor, a.envs, a.steps)?;
+    let r = crowdnav_predictor::bench::run(&dir, a.predictor, a.envs, a.steps)?;
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&r)?),
         Format::Table => {

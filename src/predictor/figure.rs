@@ -5,6 +5,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use crate::render::{Ellipse, INK, PRED as ORANGE, Rgb, SIGMA, write_atomic};
 use anyhow::Context;
 use clap::ValueEnum;
 use crowdnav_predictor::DropoutMode;
@@ -14,9 +15,6 @@ use crowdnav_predictor::fast::FastNet;
 use crowdnav_predictor::grid::Inside;
 use crowdnav_predictor::rollout::{Engine, PedPrediction, window_group};
 use crowdnav_predictor::{PredictorSpec, Pretrained};
-use tiny_skia::Pixmap;
-
-use crate::render::{Canvas, Ellipse, GRID, INK, PRED as ORANGE, Rgb, SIGMA, write_atomic};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -67,67 +65,50 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
 }
 
 fn draw(w: &crowdnav_predictor::data::Window, predictions: &[(String, Vec<PedPrediction>)], dropout: &str, size: u32) -> anyhow::Result<Vec<u8>> {
-    // The plot area: every position and every mean, with a margin.
+    // The plot area: every position and every mean, with a margin, at one scale on both axes.
     let mut pts: Vec<[f32; 2]> = (0..w.n()).flat_map(|i| (0..OBS + PRED).map(move |f| (f, i))).map(|(f, i)| w.p(f, i)).collect();
     pts.extend(predictions.iter().flat_map(|(_, ps)| ps.iter().flat_map(|p| p.mu)));
     let (lo, hi) =
         pts.iter().fold(([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]), |(lo, hi), p| ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])]));
-    let (lo, hi) = ([lo[0] - 1.5, lo[1] - 1.5], [hi[0] + 1.5, hi[1] + 1.5]);
-    let span = (hi[0] - lo[0]).max(hi[1] - lo[1]);
-    let scale = size as f32 / span;
-    let (left, top, bottom) = (70.0f32, 40.0f32, 110.0f32);
-    let (pw, ph) = (((hi[0] - lo[0]) * scale).ceil(), ((hi[1] - lo[1]) * scale).ceil());
-    let mut cv = Canvas { pm: Pixmap::new((left + pw + 20.0) as u32, (top + ph + bottom) as u32).context("figure too large")?, k: size as f32 / 800.0 };
-    cv.pm.fill(tiny_skia::Color::WHITE);
-    let px = |p: [f32; 2]| (left + (p[0] - lo[0]) * scale, top + (hi[1] - p[1]) * scale);
-    // Axes: a tick every 1, 2 or 5 m, labelled in metres.
-    let step = [1.0f32, 2.0, 5.0, 10.0].into_iter().find(|s| span / s <= 12.0).unwrap_or(10.0);
-    for axis in 0..2 {
-        let mut t = (lo[axis] / step).ceil() * step;
-        while t <= hi[axis] {
-            if axis == 0 {
-                let x = px([t, lo[1]]).0;
-                cv.fill_rect(x, top, 1.0, ph, GRID);
-                cv.text(x as i32 - 8, (top + ph) as i32 + 6, &format!("{t:.0}"), 1, INK);
-            } else {
-                let y = px([lo[0], t]).1;
-                cv.fill_rect(left, y, pw, 1.0, GRID);
-                cv.text(8, y as i32 - 4, &format!("{t:.0}"), 1, INK);
+    let (lo, hi) = ([lo[0] as f64 - 1.5, lo[1] as f64 - 1.5], [hi[0] as f64 + 1.5, hi[1] as f64 + 1.5]);
+    let scale = size as f64 / (hi[0] - lo[0]).max(hi[1] - lo[1]);
+    let (pw, ph) = (((hi[0] - lo[0]) * scale).ceil() as u32, ((hi[1] - lo[1]) * scale).ceil() as u32);
+    let (left, bottom, top, margin) = (60u32, 50u32, 40u32, 12u32);
+    let image = (pw + left + 2 * margin, ph + bottom + top + 2 * margin);
+    let title = format!("HBS test window: {} pedestrians, observed 3 s, predicted 3 s (dropout {dropout})", w.n());
+    let at = |p: [f32; 2]| (p[0] as f64, p[1] as f64);
+    crate::chart::map_png(image, &title, (lo[0]..hi[0], lo[1]..hi[1]), (left, bottom), |chart| {
+        use plotters::prelude::*;
+        let c = |r: Rgb| RGBColor(r.0, r.1, r.2);
+        for i in 0..w.n() {
+            let hist = LineSeries::new((0..OBS).map(|f| at(w.p(f, i))), c(HISTORY).stroke_width(2));
+            let s = chart.draw_series(hist)?;
+            if i == 0 {
+                s.label("observed (3 s)").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], c(HISTORY).stroke_width(2)));
             }
-            t += step;
-        }
-    }
-    cv.polyline(&[(left, top), (left, top + ph), (left + pw, top + ph)], INK, 1.0, 1.5, None);
-    cv.text((left + pw / 2.0) as i32 - 20, (top + ph) as i32 + 22, "x (m)", 1, INK);
-    cv.text(8, top as i32 - 18, "y (m)", 1, INK);
-    cv.text(left as i32, 8, &format!("HBS test window: {} pedestrians, observed 3 s, predicted 3 s (dropout {dropout})", w.n()), 1, INK);
-    for i in 0..w.n() {
-        let hist: Vec<_> = (0..OBS).map(|f| px(w.p(f, i))).collect();
-        cv.polyline(&hist, HISTORY, 1.0, 2.0, None);
-        let truth: Vec<_> = (OBS - 1..OBS + PRED).map(|f| px(w.p(f, i))).collect();
-        cv.polyline(&truth, INK, 1.0, 2.0, Some([5.0, 4.0]));
-        cv.fill_circle(px(w.p(OBS - 1, i)), 3.5 * cv.k, INK, 1.0);
-    }
-    for ((_, preds), &c) in predictions.iter().zip(&COLOURS) {
-        for p in preds {
-            let mut line = vec![px(w.p(OBS - 1, p.row))];
-            line.extend(p.mu.iter().map(|&m| px(m)));
-            cv.polyline(&line, c, 0.9, 2.0, None);
-            for k in 0..PRED {
-                let (sx, sy, r) = (p.sigma[k][0], p.sigma[k][1], p.rho[k]);
-                let e = Ellipse::of_cov([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]]);
-                cv.stroke_ellipse(px(p.mu[k]), e.major * scale, e.minor * scale, e.angle, c, 1.0);
+            let truth = DashedLineSeries::new((OBS - 1..OBS + PRED).map(|f| at(w.p(f, i))), 6, 4, c(INK).stroke_width(2));
+            let s = chart.draw_series(truth)?;
+            if i == 0 {
+                s.label("true future (3 s)").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 8, y)], c(INK).stroke_width(2)));
             }
         }
-    }
-    // Legend, under the axes.
-    let y0 = (top + ph) as i32 + 44;
-    let mut entries: Vec<(Rgb, String, Option<[f32; 2]>)> = vec![(HISTORY, "observed (3 s)".into(), None), (INK, "true future (3 s)".into(), Some([5.0, 4.0]))];
-    entries.extend(predictions.iter().zip(&COLOURS).map(|((name, _), &c)| (c, format!("{name}: predicted mean, 1 sigma"), None)));
-    for (j, (c, label, dash)) in entries.iter().enumerate() {
-        let (x, y) = (left as i32 + (j as i32 % 2) * 420, y0 + (j as i32 / 2) * 22);
-        cv.polyline(&[(x as f32, y as f32 + 4.0), (x as f32 + 28.0, y as f32 + 4.0)], *c, 1.0, 2.0, *dash);
-        cv.text(x + 36, y, label, 1, INK);
-    }
-    cv.pm.encode_png().context("PNG encoding failed")
+        for ((name, preds), &colour) in predictions.iter().zip(&COLOURS) {
+            let col = c(colour);
+            for (j, p) in preds.iter().enumerate() {
+                let mean = std::iter::once(at(w.p(OBS - 1, p.row))).chain(p.mu.iter().map(|&m| at(m)));
+                let s = chart.draw_series(LineSeries::new(mean, col.stroke_width(2)).point_size(2))?;
+                if j == 0 {
+                    s.label(format!("{name}: predicted mean, 1σ")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], col.stroke_width(2)));
+                }
+                for k in 0..PRED {
+                    let (sx, sy, r) = (p.sigma[k][0], p.sigma[k][1], p.rho[k]);
+                    let e = Ellipse::of_cov([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]]);
+                    chart.draw_series(std::iter::once(PathElement::new(e.outline(p.mu[k], 48), col.mix(0.85).stroke_width(1))))?;
+                }
+            }
+        }
+        // The pedestrians' positions now, on top of everything.
+        chart.draw_series((0..w.n()).map(|i| Circle::new(at(w.p(OBS - 1, i)), 4, c(INK).filled())))?;
+        Ok(())
+    })
 }
