@@ -7,9 +7,9 @@ use plotters::coord::Shift;
 use plotters::element::ErrorBar;
 use plotters::prelude::*;
 
-use crate::render::Rgb;
+use crate::palette::Rgb;
 
-/// Any family name: every text is set in the embedded font (see [`Canvas`]).
+/// Any family name: every text is set in the embedded font (see [`ChartBackend`]).
 const FAMILY: &str = "sans-serif";
 
 /// One curve. An empty name leaves it out of the legend.
@@ -73,7 +73,7 @@ fn colour(c: Rgb) -> RGBColor {
     RGBColor(c.0, c.1, c.2)
 }
 
-pub(crate) use backend::Canvas;
+pub(crate) use backend::ChartBackend;
 
 /// The backend lives apart so that its trait imports do not clash with plotters' prelude.
 mod backend {
@@ -83,11 +83,11 @@ mod backend {
 
     /// plotters' bitmap backend with the text set by [`crate::font`]: kerned, anti-aliased, and the
     /// same typeface as the scenario renders.
-    pub(crate) struct Canvas<'a>(pub(super) BitMapBackend<'a>);
+    pub(crate) struct ChartBackend<'a>(pub(super) BitMapBackend<'a>);
 
     type Fail<'a> = DrawingErrorKind<<BitMapBackend<'a> as DrawingBackend>::ErrorType>;
 
-    impl<'a> DrawingBackend for Canvas<'a> {
+    impl<'a> DrawingBackend for ChartBackend<'a> {
         type ErrorType = <BitMapBackend<'a> as DrawingBackend>::ErrorType;
 
         fn get_size(&self) -> (u32, u32) {
@@ -155,11 +155,11 @@ mod backend {
 }
 
 /// Draws into an RGB buffer of `size` and encodes it as PNG.
-fn png(size: (u32, u32), draw: impl FnOnce(&DrawingArea<Canvas, Shift>) -> anyhow::Result<()>) -> anyhow::Result<Vec<u8>> {
+fn png(size: (u32, u32), draw: impl FnOnce(&DrawingArea<ChartBackend, Shift>) -> anyhow::Result<()>) -> anyhow::Result<Vec<u8>> {
     let (w, h) = size;
     let mut rgb = vec![255u8; (w * h * 3) as usize];
     {
-        let root = Canvas(BitMapBackend::with_buffer(&mut rgb, size)).into_drawing_area();
+        let root = ChartBackend(BitMapBackend::with_buffer(&mut rgb, size)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_error)?;
         draw(&root)?;
         root.present().map_err(plot_error)?;
@@ -209,7 +209,7 @@ pub(crate) fn panels_png(size: (u32, u32), cols: usize, panels: &[Panel]) -> any
     })
 }
 
-fn draw_panel(area: &DrawingArea<Canvas, Shift>, p: &Panel) -> anyhow::Result<()> {
+fn draw_panel(area: &DrawingArea<ChartBackend, Shift>, p: &Panel) -> anyhow::Result<()> {
     let band_x = p.bands.iter().flat_map(|b| b.xs.iter().copied());
     let (x0, x1) = extent(p.lines.iter().flat_map(|l| l.xs.iter().copied()).chain(band_x)).unwrap_or((0.0, 1.0));
     let x0 = x0.max(0.0).min(x1 - 1e-9);
@@ -358,7 +358,8 @@ pub(crate) fn intervals_png(title: &str, x_label: &str, rows: &[Interval], refer
 }
 
 /// The chart context of [`map_png`]: metres on both axes.
-pub(crate) type MapChart<'a, 'b> = ChartContext<'a, Canvas<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+pub(crate) type MapChart<'a, 'b> =
+    ChartContext<'a, ChartBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
 
 /// A map in metres: `image` pixels, axes over `range` with x and y labelled in metres, the
 /// caller's `draw` adding the data, and a legend of what it labelled. The caller sizes `image` so

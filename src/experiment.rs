@@ -24,7 +24,8 @@ use serde::{Deserialize, Serialize};
 use crate::chart::{Band, Interval, LegendAt, Line, Panel, intervals_png, panels_png};
 use crate::eval::{Built, PlannerArg, PlannerArgs, PredictionArg};
 use crate::output::Format;
-use crate::render::{ALERT, GOAL, INK, PLAN, Rgb, SIGMA, WARN, write_atomic};
+use crate::output::write_atomic;
+use crate::palette::{ALERT, GOAL, INK, PLAN, Rgb, SIGMA, WARN};
 use crate::scenarios::SplitArg;
 use crate::validate;
 

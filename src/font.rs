@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 use ab_glyph::{Font, FontRef, PxScale, ScaleFont, point};
 use tiny_skia::{Pixmap, PremultipliedColorU8};
 
-use crate::render::Rgb;
+use crate::palette::Rgb;
 
 const BYTES: &[u8] = include_bytes!("../assets/fonts/DejaVuSans-subset.ttf");
 

@@ -9,6 +9,7 @@ mod eval;
 mod experiment;
 mod font;
 mod output;
+mod palette;
 mod plot;
 mod predictor;
 mod pretrained;

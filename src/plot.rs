@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::chart::{LegendAt, Line, Panel, panels_png};
-use crate::render::{ALERT, GOAL, INK, PLAN, SIGMA, WARN, write_atomic};
+use crate::output::write_atomic;
+use crate::palette::{ALERT, GOAL, INK, PLAN, SIGMA, WARN};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

@@ -5,7 +5,9 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::render::{Ellipse, INK, PRED as ORANGE, Rgb, SIGMA, write_atomic};
+use crate::output::write_atomic;
+use crate::palette::{INK, PRED as ORANGE, Rgb, SIGMA};
+use crate::render::Ellipse;
 use anyhow::Context;
 use clap::ValueEnum;
 use crowdnav_predictor::DropoutMode;

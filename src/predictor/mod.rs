@@ -22,7 +22,7 @@ use serde_json::json;
 
 use crate::chart::{LegendAt, Line, Panel, panels_png};
 use crate::output::Format;
-use crate::render::{ALERT, SIGMA};
+use crate::palette::{ALERT, SIGMA};
 
 #[derive(Debug, Subcommand)]
 pub enum PredictorCommand {
@@ -252,7 +252,7 @@ fn loss_png(csv: &Path, png: &Path) -> anyhow::Result<()> {
         legend: LegendAt::UpperRight,
     };
     let bytes = panels_png((1200, 460), 2, &[panel("training loss", "loss", &loss, ALERT), panel("validation ADE", "ADE (m)", &ade, SIGMA)])?;
-    crate::render::write_atomic(png, |f| Ok(f.write_all(&bytes)?))
+    crate::output::write_atomic(png, |f| Ok(f.write_all(&bytes)?))
 }
 
 fn metrics_json(m: &Metrics) -> serde_json::Value {
