@@ -275,16 +275,21 @@ fn draw_panel(area: &DrawingArea<ChartBackend, Shift>, p: &Panel) -> anyhow::Res
         }
     }
     if named {
-        chart
-            .configure_series_labels()
-            .position(p.legend.clone())
-            .label_font((FAMILY, TICK_PX))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(190, 190, 190))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart, p.legend.clone())?;
     }
     Ok(())
+}
+
+/// The legend of what a chart labelled, on a translucent white box.
+fn draw_legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(chart: &mut ChartContext<'a, ChartBackend<'b>, CT>, at: LegendAt) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .position(at)
+        .label_font((FAMILY, TICK_PX))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(190, 190, 190))
+        .draw()
+        .map_err(plot_error)
 }
 
 /// One row per interval, top to bottom: the mean as a dot, the interval as a bar with caps, and
@@ -345,14 +350,7 @@ pub(crate) fn intervals_png(title: &str, x_label: &str, rows: &[Interval], refer
             .map_err(plot_error)?
             .label("mean")
             .legend(move |(x, y)| Circle::new((x + 11, y), 5, ink.filled()));
-        chart
-            .configure_series_labels()
-            .position(LegendAt::UpperRight)
-            .label_font((FAMILY, TICK_PX))
-            .background_style(WHITE.mix(0.9))
-            .border_style(RGBColor(190, 190, 190))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart, LegendAt::UpperRight)?;
         Ok(())
     })
 }
@@ -393,14 +391,7 @@ pub(crate) fn map_png(
             .draw()
             .map_err(plot_error)?;
         draw(&mut chart).map_err(plot_error)?;
-        chart
-            .configure_series_labels()
-            .position(LegendAt::UpperLeft)
-            .label_font((FAMILY, TICK_PX))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(190, 190, 190))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart, LegendAt::UpperLeft)?;
         Ok(())
     })
 }

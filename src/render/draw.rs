@@ -122,7 +122,7 @@ impl Symbol {
             Symbol::Goal => "goal",
             Symbol::Car => "other car",
             Symbol::Prediction => "predicted mean",
-            Symbol::Sigma => "1 sigma",
+            Symbol::Sigma => "1σ",
             Symbol::Grid => "grid 10 m",
         }
     }
