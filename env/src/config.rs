@@ -94,6 +94,10 @@ pub struct RewardConfig {
     pub backward_penalty: f64,
     /// Collision-probability threshold δ of the uncertainty-aware prediction reward (paper Eq. 6).
     pub collision_probability_threshold: f64,
+    /// Ours, not the paper's: a factor on the prediction reward `r_pred` (1 = the paper's Eq. 5–6;
+    /// 0 = the predictions reach the policy's input only), to separate what the predicted inputs
+    /// and the prediction reward each do.
+    pub prediction_reward_scale: f64,
 }
 
 impl Default for RewardConfig {
@@ -108,6 +112,7 @@ impl Default for RewardConfig {
             spin_penalty: 200.0,
             backward_penalty: 2.0,
             collision_probability_threshold: 0.1,
+            prediction_reward_scale: 1.0,
         }
     }
 }
@@ -224,7 +229,7 @@ impl EnvConfig {
         let spin = rw.spin_penalty.abs() * self.robot.max_heading_change.powi(2);
         let backward = rw.backward_penalty.abs() * self.robot.v_pref;
         // 2·collision_penalty / 2^(k+2) with k ≥ 0.
-        let prediction = rw.collision_penalty.abs() / 2.0;
+        let prediction = rw.collision_penalty.abs() / 2.0 * rw.prediction_reward_scale;
         terminal.max(danger).max(progress) + spin + backward + prediction
     }
 
@@ -264,6 +269,10 @@ impl EnvConfig {
             if !v.is_finite() {
                 return bad(field, format!("{v}, but it must be a finite number"));
             }
+        }
+        let k = self.reward.prediction_reward_scale;
+        if !(k.is_finite() && k >= 0.0) {
+            return bad("env.reward.prediction_reward_scale", format!("{k}, but it must be a finite number ≥ 0"));
         }
         let p = self.reward.collision_probability_threshold;
         if !(p > 0.0 && p < 1.0) {
@@ -340,5 +349,8 @@ mod tests {
         let mut c = EnvConfig::default();
         c.reward.collision_probability_threshold = 1.5;
         assert!(c.validate().unwrap_err().to_string().contains("(0, 1)"));
+        let mut c = EnvConfig::default();
+        c.reward.prediction_reward_scale = -1.0;
+        assert_eq!(c.validate().unwrap_err().field, "env.reward.prediction_reward_scale");
     }
 }

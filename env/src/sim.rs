@@ -480,7 +480,7 @@ impl CrowdEnv {
         self.obs.robot_node = [r.px, r.py, cfg.robot.radius as f32, g[0], g[1], cfg.robot.v_pref as f32, r.theta];
         self.obs.temporal_edges = [r.vx, r.vy];
         let consider_vehicles = cfg.consider_vehicles;
-        let pred_reward = if cfg.prediction == PredictionMode::None { 0.0 } else { self.prediction_reward() };
+        let pred_reward = if cfg.prediction == PredictionMode::None { 0.0 } else { cfg.reward.prediction_reward_scale * self.prediction_reward() };
         self.fill_pedestrian_rows();
         if consider_vehicles {
             self.fill_vehicle_rows();
@@ -822,6 +822,17 @@ mod tests {
         assert_eq!(t.info, StepInfo::Nothing);
         close(t.pred_reward, -5.0, 1e-12);
         close(t.reward, t.env_reward - 5.0, 1e-12);
+        // `prediction_reward_scale` scales r_pred alone; 0 keeps the 14 predicted features.
+        for (scale, expected) in [(0.25, -1.25), (0.0, 0.0)] {
+            let mut cfg = e.config().clone();
+            cfg.reward.prediction_reward_scale = scale;
+            let mut scaled = CrowdEnv::new(cfg, world(vec![walking("ped", 1, 0..40, 15.0, 0.0, -2.0, 0.0)]), None).unwrap();
+            scaled.reset(0);
+            let u = scaled.step([0.0, 0.0]);
+            close(u.pred_reward, expected, 1e-12);
+            close(u.env_reward, t.env_reward, 1e-12);
+            assert_eq!(scaled.observation().width, 14);
+        }
     }
 
     #[test]
