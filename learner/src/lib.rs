@@ -11,4 +11,4 @@ pub mod run;
 
 pub use checkpoint::{Checkpoint, Counters, Manifest};
 pub use ppo::{Ppo, PpoConfig, UpdateStats};
-pub use run::{LearnerRun, LearnerSettings, RolloutsFrom, RunSummary};
+pub use run::{Learner, LearnerRun, LearnerSettings, RolloutsFrom, RunSummary};

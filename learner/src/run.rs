@@ -18,7 +18,7 @@ use burn::tensor::{Bytes, Device};
 use crowdnav_env::EnvConfig;
 use crowdnav_policy::{PolicyConfig, PolicySpec};
 use crowdnav_proto::{EpisodeStats, Seal};
-use crowdnav_replay::{AdmissionConfig, ReplayStore};
+use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout};
 use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerTls, Services, StatusSnapshot, WeightsHub};
 use crowdnav_transport::zenoh::{handlers::FifoChannelHandler, pubsub::Subscriber, sample::Sample};
 use crowdnav_transport::{Keys, WeightsBroadcaster, ZenohConfig};
@@ -251,218 +251,313 @@ struct MetricsLine<'a> {
     dropped_stale: u64,
 }
 
+/// Trains until the step budget is reached or `stop` is raised: [`Learner::open`], then
+/// [`Learner::next_batch`] → [`Learner::step`] until done, then [`Learner::close`].
 pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
-    r.ppo.validate()?;
-    std::fs::create_dir_all(&r.run_dir).with_context(|| format!("cannot create {}", r.run_dir.display()))?;
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let keys = Keys::new(&r.run)?;
-    let device = Device::flex().autodiff();
-
-    // Model, optimizer and counters: fresh, or from the latest checkpoint.
-    let (mut ppo, mut counters) = if r.resume {
-        let c = checkpoint::load_newest_intact(&r.run_dir).with_context(|| format!("--resume: no usable checkpoint in {}", r.run_dir.display()))?;
-        anyhow::ensure!(
-            c.manifest.network == r.network && c.manifest.spatial_width == r.spec.network.spatial_width,
-            "--resume: checkpoint {} is a `{}` network of width {}, the config asks for `{}` of width {}",
-            c.dir.display(),
-            c.manifest.network,
-            c.manifest.spatial_width,
-            r.network,
-            r.spec.network.spatial_width
-        );
-        let model = crowdnav_policy::from_bytes(&r.spec.network, &c.model, &device)?;
-        let mut ppo = Ppo::with_model(r.ppo.clone(), r.spec.network.clone(), model, r.seed.wrapping_add(c.manifest.counters.version), device.clone());
-        ppo.optim =
-            ppo.optim.from_bytes(Bytes::from_bytes_vec(c.optimizer.clone())).map_err(|e| anyhow::anyhow!("optimizer state in {}: {e}", c.dir.display()))?;
-        tracing::info!("resuming from {} (version {}, {} env steps)", c.dir.display(), c.manifest.counters.version, c.manifest.counters.env_steps);
-        (ppo, c.manifest.counters)
-    } else {
-        (Ppo::new(r.ppo.clone(), r.spec.network.clone(), r.seed, device.clone()), Counters::default())
-    };
-
-    let d = r.spec.network.spatial_width;
-    // This learner is the run's only checkpoint writer: what a killed predecessor left half
-    // written goes.
-    let removed = checkpoint::remove_partial(&checkpoint::root_of(&r.run_dir))?;
-    if removed > 0 {
-        tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
+    let mut learner = Learner::open(r)?;
+    while !learner.done() {
+        let Some(batch) = learner.next_batch()? else { break };
+        learner.step(&batch)?;
     }
-    let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, &r.spec.env, r.chunk_key.clone()));
-    store.set_version(counters.version);
+    learner.close()
+}
 
-    let (session, broadcaster, subscriber) = rt.block_on(async {
-        let session = crowdnav_transport::open(&r.zenoh).await?;
-        let b = WeightsBroadcaster::new(&session, &keys, Seal::of(r.integrity, r.chunk_key.as_ref()), r.zenoh.shared_memory_in_use()).await?;
-        let from = match r.settings.rollouts_from {
-            RolloutsFrom::Actors => keys.all_rollouts(),
-            RolloutsFrom::Replay => keys.all_admitted(),
+/// One learner process: its PPO state and counters, its replay store, and its faces to the
+/// actors (zenoh, and gRPC when configured).
+pub struct Learner {
+    r: LearnerRun,
+    rt: tokio::runtime::Runtime,
+    keys: Keys,
+    ppo: Ppo,
+    counters: Counters,
+    store: ReplayStore,
+    session: crowdnav_transport::zenoh::Session,
+    broadcaster: WeightsBroadcaster,
+    ingest: Ingest,
+    hub: Option<WeightsHub>,
+    server: Option<crowdnav_rpc::ServerHandle>,
+    status: crowdnav_rpc::SharedStatus,
+    metrics: std::fs::File,
+    bar: indicatif::ProgressBar,
+    /// The last 100 finished episodes, for the rates in `metrics.jsonl`.
+    recent: VecDeque<EpisodeStats>,
+    last_checkpoint: Option<PathBuf>,
+    start: Instant,
+    start_steps: u64,
+    updates_this_run: u64,
+    spec_json: serde_json::Value,
+}
+
+impl Learner {
+    /// Loads or creates the model, opens the zenoh session (and the gRPC server), and publishes
+    /// the starting weights.
+    pub fn open(r: LearnerRun) -> anyhow::Result<Learner> {
+        r.ppo.validate()?;
+        std::fs::create_dir_all(&r.run_dir).with_context(|| format!("cannot create {}", r.run_dir.display()))?;
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+        let keys = Keys::new(&r.run)?;
+        let device = Device::flex().autodiff();
+
+        // Model, optimizer and counters: fresh, or from the latest checkpoint.
+        let (ppo, counters) = if r.resume {
+            let c = checkpoint::load_newest_intact(&r.run_dir).with_context(|| format!("--resume: no usable checkpoint in {}", r.run_dir.display()))?;
+            anyhow::ensure!(
+                c.manifest.network == r.network && c.manifest.spatial_width == r.spec.network.spatial_width,
+                "--resume: checkpoint {} is a `{}` network of width {}, the config asks for `{}` of width {}",
+                c.dir.display(),
+                c.manifest.network,
+                c.manifest.spatial_width,
+                r.network,
+                r.spec.network.spatial_width
+            );
+            let model = crowdnav_policy::from_bytes(&r.spec.network, &c.model, &device)?;
+            let mut ppo = Ppo::with_model(r.ppo.clone(), r.spec.network.clone(), model, r.seed.wrapping_add(c.manifest.counters.version), device.clone());
+            ppo.optim =
+                ppo.optim.from_bytes(Bytes::from_bytes_vec(c.optimizer.clone())).map_err(|e| anyhow::anyhow!("optimizer state in {}: {e}", c.dir.display()))?;
+            tracing::info!("resuming from {} (version {}, {} env steps)", c.dir.display(), c.manifest.counters.version, c.manifest.counters.env_steps);
+            (ppo, c.manifest.counters)
+        } else {
+            (Ppo::new(r.ppo.clone(), r.spec.network.clone(), r.seed, device.clone()), Counters::default())
         };
-        let s = crowdnav_transport::chunk_subscriber(&session, from, r.settings.ingest_capacity.max(1)).await?;
-        anyhow::Ok((session, b, s))
-    })?;
-    // The gRPC face, when configured: the same chunks, weights and checkpoints as over zenoh,
-    // plus the status that `crowdnav status` shows (kept current either way: it is cheap).
-    let status = StatusSnapshot::shared(&r.run);
-    let (server, grpc_rollouts, hub) = match r.settings.grpc_server_config()? {
-        Some(config) => {
-            let root = r.run_dir.join(checkpoint::DIR);
-            // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
-            std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
-            let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
-            let hub = WeightsHub::new(Seal::of(r.integrity, r.chunk_key.as_ref()));
-            let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
-            let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
-            tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());
-            (Some(server), Some(rx), Some(hub))
-        }
-        None => (None, None, None),
-    };
-    let mut ingest = Ingest { zenoh: subscriber, grpc: grpc_rollouts };
-    let publish = |ppo: &Ppo, version: u64| -> anyhow::Result<()> {
-        let blob = crowdnav_policy::to_bytes(&ppo.model)?;
-        if let Some(hub) = &hub {
-            hub.publish(version, &blob);
-        }
-        rt.block_on(broadcaster.publish(version, &blob)).map(drop)
-    };
-    publish(&ppo, counters.version)?;
-    status.lock().expect("status lock").record_progress(counters.version, counters.env_steps, counters.episodes, 0.0);
-    tracing::info!("learner up: run `{}`, policy version {}, waiting for {} env sequences per update", r.run, counters.version, r.batch_envs);
 
-    let metrics_path = r.run_dir.join("metrics.jsonl");
-    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    let bar = if r.progress { indicatif::ProgressBar::new(r.total_env_steps) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps ({per_sec}) {msg}").expect("template").progress_chars("=> "));
-    bar.set_position(counters.env_steps);
-    let mut recent: VecDeque<EpisodeStats> = VecDeque::with_capacity(100);
-    let mut last_checkpoint = None;
-    let start = Instant::now();
-    let start_steps = counters.env_steps;
-    let mut updates_this_run = 0u64;
-    let spec_json = serde_json::to_value(&r.spec)?;
-    let write_checkpoint = |ppo: &Ppo, counters: Counters| -> anyhow::Result<PathBuf> {
-        let model = crowdnav_policy::to_bytes(&ppo.model)?;
-        let optim = ppo.optim.into_bytes().map_err(|e| anyhow::anyhow!("optimizer state: {e}"))?.to_vec();
-        let manifest = Manifest {
-            format: checkpoint::FORMAT,
+        // This learner is the run's only checkpoint writer: what a killed predecessor left half
+        // written goes.
+        let removed = checkpoint::remove_partial(&checkpoint::root_of(&r.run_dir))?;
+        if removed > 0 {
+            tracing::info!("removed {removed} partial checkpoint file(s) of an interrupted write");
+        }
+        let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, &r.spec.env, r.chunk_key.clone()));
+        store.set_version(counters.version);
+
+        let (session, broadcaster, subscriber) = rt.block_on(async {
+            let session = crowdnav_transport::open(&r.zenoh).await?;
+            let b = WeightsBroadcaster::new(&session, &keys, Seal::of(r.integrity, r.chunk_key.as_ref()), r.zenoh.shared_memory_in_use()).await?;
+            let from = match r.settings.rollouts_from {
+                RolloutsFrom::Actors => keys.all_rollouts(),
+                RolloutsFrom::Replay => keys.all_admitted(),
+            };
+            let s = crowdnav_transport::chunk_subscriber(&session, from, r.settings.ingest_capacity.max(1)).await?;
+            anyhow::Ok((session, b, s))
+        })?;
+        // The gRPC face, when configured: the same chunks, weights and checkpoints as over zenoh,
+        // plus the status that `crowdnav status` shows (kept current either way: it is cheap).
+        let status = StatusSnapshot::shared(&r.run);
+        let (server, grpc_rollouts, hub) = match r.settings.grpc_server_config()? {
+            Some(config) => {
+                let root = r.run_dir.join(checkpoint::DIR);
+                // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
+                std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
+                let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
+                let hub = WeightsHub::new(Seal::of(r.integrity, r.chunk_key.as_ref()));
+                let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
+                let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
+                tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());
+                (Some(server), Some(rx), Some(hub))
+            }
+            None => (None, None, None),
+        };
+
+        let metrics_path = r.run_dir.join("metrics.jsonl");
+        let metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
+        let bar = if r.progress { indicatif::ProgressBar::new(r.total_env_steps) } else { indicatif::ProgressBar::hidden() };
+        bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps ({per_sec}) {msg}").expect("template").progress_chars("=> "));
+        bar.set_position(counters.env_steps);
+        let spec_json = serde_json::to_value(&r.spec)?;
+        let learner = Learner {
+            rt,
+            keys,
+            ppo,
             counters,
-            network: r.network.clone(),
-            spatial_width: d,
-            config_toml: r.config_toml.clone(),
-            policy: Some(spec_json.clone()),
-            files: vec![],
-            created_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |t| t.as_secs()),
+            store,
+            session,
+            broadcaster,
+            ingest: Ingest { zenoh: subscriber, grpc: grpc_rollouts },
+            hub,
+            server,
+            status,
+            metrics,
+            bar,
+            recent: VecDeque::with_capacity(100),
+            last_checkpoint: None,
+            start: Instant::now(),
+            start_steps: counters.env_steps,
+            updates_this_run: 0,
+            spec_json,
+            r,
         };
-        checkpoint::write(&r.run_dir, manifest, &model, &optim)
-    };
+        learner.publish()?;
+        learner.status.lock().expect("status lock").record_progress(counters.version, counters.env_steps, counters.episodes, 0.0);
+        tracing::info!(
+            "learner up: run `{}`, policy version {}, waiting for {} env sequences per update",
+            learner.r.run,
+            counters.version,
+            learner.r.batch_envs
+        );
+        Ok(learner)
+    }
 
-    while counters.env_steps < r.total_env_steps && !r.stop.load(Ordering::Relaxed) {
-        // Ingest until a full batch of the current version is there (or we are told to stop).
+    /// The step budget is reached or a stop was asked for.
+    pub fn done(&self) -> bool {
+        self.counters.env_steps >= self.r.total_env_steps || self.r.stop.load(Ordering::Relaxed)
+    }
+
+    /// Sends the current weights to the actors (zenoh, and the gRPC hub when there is one).
+    fn publish(&self) -> anyhow::Result<()> {
+        let blob = crowdnav_policy::to_bytes(&self.ppo.model)?;
+        if let Some(hub) = &self.hub {
+            hub.publish(self.counters.version, &blob);
+        }
+        self.rt.block_on(self.broadcaster.publish(self.counters.version, &blob)).map(drop)
+    }
+
+    /// Ingests chunks until a full batch of the current version is there; `None` when told to
+    /// stop first.
+    pub fn next_batch(&mut self) -> anyhow::Result<Option<Vec<Rollout>>> {
         let (waiting, mut told) = (Instant::now(), false);
-        let batch = loop {
-            if let Some(b) = store.take_batch(r.batch_envs) {
-                break Some(b);
+        loop {
+            if let Some(b) = self.store.take_batch(self.r.batch_envs) {
+                return Ok(Some(b));
             }
-            if r.stop.load(Ordering::Relaxed) {
-                break None;
+            if self.r.stop.load(Ordering::Relaxed) {
+                return Ok(None);
             }
-            if !told && waiting.elapsed().as_secs_f64() > r.settings.stall_warn_s {
+            if !told && waiting.elapsed().as_secs_f64() > self.r.settings.stall_warn_s {
                 told = true;
-                let queued = store.queued_actors();
-                let s = status.lock().expect("status lock");
+                let queued = self.store.queued_actors();
+                let s = self.status.lock().expect("status lock");
                 let missing: Vec<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).filter(|a| !queued.contains(a)).collect();
                 tracing::warn!(
                     "no full batch of version {} for {:.0} s ({} of {} env sequences queued, from {queued:?}); nothing queued from the known actor(s) {missing:?}: stopped or dead?",
-                    counters.version,
+                    self.counters.version,
                     waiting.elapsed().as_secs_f64(),
-                    store.envs_waiting(),
-                    r.batch_envs
+                    self.store.envs_waiting(),
+                    self.r.batch_envs
                 );
             }
-            ingest.next(&rt, Duration::from_millis(200), |source, bytes| {
+            let (store, status) = (&mut self.store, &self.status);
+            self.ingest.next(&self.rt, Duration::from_millis(200), |source, bytes| {
                 let admitted = store.admit_bytes(source, bytes);
                 let mut s = status.lock().expect("status lock");
                 s.record_admission(source, &admitted);
                 s.record_replay(&store.stats());
             })?;
-        };
-        let Some(batch) = batch else { break };
-        status.lock().expect("status lock").record_batch(&batch, counters.version);
+        }
+    }
+
+    /// One PPO update on `batch`, then the new weights out, a `metrics.jsonl` line, and a
+    /// checkpoint every `checkpoint_every` versions.
+    pub fn step(&mut self, batch: &[Rollout]) -> anyhow::Result<UpdateStats> {
+        self.status.lock().expect("status lock").record_batch(batch, self.counters.version);
         let t0 = Instant::now();
-        let stats = ppo.update(&batch, counters.version as usize);
+        let stats = self.ppo.update(batch, self.counters.version as usize);
         let update_s = t0.elapsed().as_secs_f64();
         if stats.skipped_minibatches > 0 {
             let senders: std::collections::BTreeSet<&str> = batch.iter().map(|b| b.actor_id.as_str()).collect();
             tracing::warn!(
                 "update {}: skipped {} minibatch step(s) whose loss or gradient norm was not finite (batch from {senders:?}); the weights did not take them",
-                counters.version,
+                self.counters.version,
                 stats.skipped_minibatches
             );
         }
+        let counters = &mut self.counters;
         counters.version += 1;
         counters.env_steps += batch.iter().map(|b| (b.steps * b.envs) as u64).sum::<u64>();
-        for b in &batch {
+        for b in batch {
             for e in &b.episodes {
-                if recent.len() == 100 {
-                    recent.pop_front();
+                if self.recent.len() == 100 {
+                    self.recent.pop_front();
                 }
-                recent.push_back(e.clone());
+                self.recent.push_back(e.clone());
                 counters.episodes += 1;
             }
         }
-        store.set_version(counters.version);
-        publish(&ppo, counters.version)?;
-        updates_this_run += 1;
+        let counters = *counters;
+        self.store.set_version(counters.version);
+        self.publish()?;
+        self.updates_this_run += 1;
 
+        let recent = &self.recent;
         let rate = |o: &str| recent.iter().filter(|e| e.outcome == o).count() as f64 / recent.len().max(1) as f64;
-        let wall = start.elapsed().as_secs_f64();
+        let wall = self.start.elapsed().as_secs_f64();
+        let replay = self.store.stats();
         let line = MetricsLine {
             update: counters.version,
             version: counters.version,
             env_steps: counters.env_steps,
             episodes: counters.episodes,
             wall_s: wall,
-            env_steps_per_s: (counters.env_steps - start_steps) as f64 / wall.max(1e-9),
+            env_steps_per_s: (counters.env_steps - self.start_steps) as f64 / wall.max(1e-9),
             update_s,
             stats: &stats,
             success_rate: rate("success"),
             collision_rate: rate("collision"),
             timeout_rate: rate("timeout"),
             mean_return: recent.iter().map(|e| e.episode_return as f64).sum::<f64>() / recent.len().max(1) as f64,
-            rejected: store.stats().rejected.values().sum(),
-            rejects: store.stats().rejected,
-            dropped_stale: store.stats().dropped_stale,
+            rejected: replay.rejected.values().sum(),
+            rejects: replay.rejected.clone(),
+            dropped_stale: replay.dropped_stale,
         };
-        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        writeln!(self.metrics, "{}", serde_json::to_string(&line)?)?;
         {
-            let mut s = status.lock().expect("status lock");
-            s.record_replay(&store.stats());
+            let mut s = self.status.lock().expect("status lock");
+            s.record_replay(&replay);
             s.record_progress(counters.version, counters.env_steps, counters.episodes, line.env_steps_per_s);
         }
-        bar.set_position(counters.env_steps);
-        let lag = if r.settings.max_policy_lag > 0 { format!(" | lag {:.1}", stats.policy_lag_mean) } else { String::new() };
-        bar.set_message(format!(
+        self.bar.set_position(counters.env_steps);
+        let lag = if self.r.settings.max_policy_lag > 0 { format!(" | lag {:.1}", stats.policy_lag_mean) } else { String::new() };
+        self.bar.set_message(format!(
             "v{} success {:.2} coll {:.2} | pi {:+.3} V {:.3}{lag}",
             counters.version, line.success_rate, line.collision_rate, stats.policy_loss, stats.value_loss
         ));
-        if r.settings.checkpoint_every > 0 && counters.version % r.settings.checkpoint_every == 0 {
-            last_checkpoint = Some(write_checkpoint(&ppo, counters)?);
+        if self.r.settings.checkpoint_every > 0 && counters.version % self.r.settings.checkpoint_every == 0 {
+            self.checkpoint()?;
         }
+        Ok(stats)
     }
-    bar.finish_and_clear();
-    // The final checkpoint, unless the newest one already holds this version (rewriting it
-    // would open a window in which `latest` names a directory being replaced).
-    if checkpoint::latest_version(&checkpoint::root_of(&r.run_dir)) != Some(counters.version) {
-        last_checkpoint = Some(write_checkpoint(&ppo, counters)?);
+
+    /// Writes a checkpoint of the current model, optimizer and counters (atomically).
+    pub fn checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+        let model = crowdnav_policy::to_bytes(&self.ppo.model)?;
+        let optim = self.ppo.optim.into_bytes().map_err(|e| anyhow::anyhow!("optimizer state: {e}"))?.to_vec();
+        let manifest = Manifest {
+            format: checkpoint::FORMAT,
+            counters: self.counters,
+            network: self.r.network.clone(),
+            spatial_width: self.r.spec.network.spatial_width,
+            config_toml: self.r.config_toml.clone(),
+            policy: Some(self.spec_json.clone()),
+            files: vec![],
+            created_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |t| t.as_secs()),
+        };
+        let dir = checkpoint::write(&self.r.run_dir, manifest, &model, &optim)?;
+        self.last_checkpoint = Some(dir.clone());
+        Ok(dir)
     }
-    let last_checkpoint = last_checkpoint.or_else(|| checkpoint::resolve(&r.run_dir).ok());
-    let _ = rt.block_on(crowdnav_transport::send_stop(&session, &keys, r.chunk_key.as_ref()));
-    if let Some(server) = server {
-        rt.block_on(server.shutdown())?;
+
+    /// The final checkpoint, a stop to the actors, and the servers down.
+    pub fn close(mut self) -> anyhow::Result<RunSummary> {
+        self.bar.finish_and_clear();
+        // The final checkpoint, unless the newest one already holds this version (rewriting it
+        // would open a window in which `latest` names a directory being replaced).
+        if checkpoint::latest_version(&checkpoint::root_of(&self.r.run_dir)) != Some(self.counters.version) {
+            self.checkpoint()?;
+        }
+        let last_checkpoint = self.last_checkpoint.clone().or_else(|| checkpoint::resolve(&self.r.run_dir).ok());
+        let _ = self.rt.block_on(crowdnav_transport::send_stop(&self.session, &self.keys, self.r.chunk_key.as_ref()));
+        if let Some(server) = self.server.take() {
+            self.rt.block_on(server.shutdown())?;
+        }
+        let wall = self.start.elapsed().as_secs_f64();
+        let counters = self.counters;
+        let summary = RunSummary {
+            counters,
+            updates_this_run: self.updates_this_run,
+            env_steps_per_s: (counters.env_steps - self.start_steps) as f64 / wall.max(1e-9),
+            last_checkpoint,
+        };
+        tracing::info!("learner done: {:?}", summary);
+        let session = self.session;
+        self.rt.block_on(async { session.close().await.ok() });
+        Ok(summary)
     }
-    let wall = start.elapsed().as_secs_f64();
-    let summary = RunSummary { counters, updates_this_run, env_steps_per_s: (counters.env_steps - start_steps) as f64 / wall.max(1e-9), last_checkpoint };
-    tracing::info!("learner done: {:?}", summary);
-    rt.block_on(async { session.close().await.ok() });
-    Ok(summary)
 }
