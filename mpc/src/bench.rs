@@ -3,7 +3,7 @@
 use crowdnav_env::{CrowdEnv, EpisodeRecord, Outcome, Planner, run_episode};
 use serde::Serialize;
 
-use crate::planner::{EpisodeStats, MpcPlanner};
+use crate::planner::{EpisodeSolves, MpcPlanner};
 
 /// Decision-time statistics (the MPC's `act`, env step excluded) and the episodes' outcomes.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -39,7 +39,7 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// Summarises per-episode MPC statistics (and, if given, the episode records' outcomes).
-pub fn report(planner: &str, predictor: &str, episodes: &[EpisodeStats], records: &[EpisodeRecord]) -> BenchReport {
+pub fn report(planner: &str, predictor: &str, episodes: &[EpisodeSolves], records: &[EpisodeRecord]) -> BenchReport {
     let steps: Vec<_> = episodes.iter().flat_map(|e| e.steps.iter()).collect();
     let mut ms: Vec<f64> = steps.iter().map(|s| 1e3 * s.solve_time_s).collect();
     ms.sort_by(f64::total_cmp);

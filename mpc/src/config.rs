@@ -109,7 +109,7 @@ pub enum GoalNormaliser {
 /// Cost weights of a hard-constraint (or unconstrained) variant. Q_a attaches to (v [m/s], ω [rad/s]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct Weights {
+pub struct CostWeights {
     pub q_v: f64,
     pub q_omega: f64,
     /// Q_p on the normalised squared goal distance.
@@ -118,13 +118,13 @@ pub struct Weights {
     pub q_ped: f64,
 }
 
-impl Default for Weights {
+impl Default for CostWeights {
     fn default() -> Self {
-        Weights { q_v: 1.0, q_omega: 1.0, q_goal: 1000.0, q_ped: 500.0 }
+        CostWeights { q_v: 1.0, q_omega: 1.0, q_goal: 1000.0, q_ped: 500.0 }
     }
 }
 
-/// Weights of the soft variant (AEDC): lighter control effort, a heavy slack.
+/// Cost weights of the soft variant (AEDC): lighter control effort, a heavy slack.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SoftWeights {
@@ -178,10 +178,10 @@ pub struct MpcConfig {
     pub delta_u_weight: f64,
     /// Drop (pedestrian, stage) constraints that no feasible plan can reach (exact).
     pub prefilter: bool,
-    pub ed_hard: Weights,
+    pub ed_hard: CostWeights,
     pub ed_soft: SoftWeights,
-    pub md_hard: Weights,
-    pub ed_cost: Weights,
+    pub md_hard: CostWeights,
+    pub ed_cost: CostWeights,
     pub solver: SolverConfig,
 }
 
@@ -196,10 +196,10 @@ impl Default for MpcConfig {
             md_delta: 0.1,
             delta_u_weight: 0.01,
             prefilter: true,
-            ed_hard: Weights::default(),
+            ed_hard: CostWeights::default(),
             ed_soft: SoftWeights::default(),
-            md_hard: Weights::default(),
-            ed_cost: Weights::default(),
+            md_hard: CostWeights::default(),
+            ed_cost: CostWeights::default(),
             solver: SolverConfig::default(),
         }
     }
@@ -207,14 +207,14 @@ impl Default for MpcConfig {
 
 impl MpcConfig {
     /// The cost weights of `variant` as (q_v, q_ω, Q_p, Q_ED).
-    pub fn weights(&self, variant: MpcVariant) -> Weights {
+    pub fn weights(&self, variant: MpcVariant) -> CostWeights {
         match variant {
             MpcVariant::EdHard => self.ed_hard,
             MpcVariant::MdHard => self.md_hard,
             MpcVariant::EdCost => self.ed_cost,
             MpcVariant::EdSoft => {
                 let s = &self.ed_soft;
-                Weights { q_v: s.q_v, q_omega: s.q_omega, q_goal: s.q_goal, q_ped: s.q_ped }
+                CostWeights { q_v: s.q_v, q_omega: s.q_omega, q_goal: s.q_goal, q_ped: s.q_ped }
             }
         }
     }

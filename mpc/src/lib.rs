@@ -10,7 +10,7 @@ pub mod problem;
 pub mod solve;
 
 pub use bench::{BenchReport, bench, report};
-pub use config::{Dynamics, GoalNormaliser, MdNormaliser, MpcConfig, MpcVariant, Profile, SoftWeights, SolverConfig, Weights};
-pub use planner::{EpisodeStats, MpcHandle, MpcPlanner, MpcShared, StepStats, planner};
+pub use config::{CostWeights, Dynamics, GoalNormaliser, MdNormaliser, MpcConfig, MpcVariant, Profile, SoftWeights, SolverConfig};
+pub use planner::{EpisodeSolves, MpcHandle, MpcPlanner, MpcShared, StepStats, planner};
 pub use problem::{Limits, PedestrianPrediction, Problem, Scene};
 pub use solve::{Solution, solve};

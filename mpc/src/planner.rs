@@ -27,9 +27,9 @@ pub struct StepStats {
     pub evaluations: usize,
 }
 
-/// One episode's MPC statistics.
+/// One episode of MPC solves: infeasible steps, restarts and per-step solver statistics.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct EpisodeStats {
+pub struct EpisodeSolves {
     /// Scenario id.
     pub scenario: usize,
     pub infeasible_steps: usize,
@@ -37,7 +37,7 @@ pub struct EpisodeStats {
     pub steps: Vec<StepStats>,
 }
 
-impl EpisodeStats {
+impl EpisodeSolves {
     pub fn solve_times_s(&self) -> impl Iterator<Item = f64> + '_ {
         self.steps.iter().map(|s| s.solve_time_s)
     }
@@ -47,7 +47,7 @@ impl EpisodeStats {
 /// statistics (one entry per `reset`, in order) and the last planned path.
 #[derive(Debug, Default)]
 pub struct MpcShared {
-    pub episodes: Vec<EpisodeStats>,
+    pub episodes: Vec<EpisodeSolves>,
     /// AV positions p_0…p_K of the last applied plan (p_0 = the AV then).
     pub planned_path: Vec<[f32; 2]>,
 }
@@ -62,7 +62,7 @@ impl MpcHandle {
     }
 
     /// Per-episode statistics so far (cloned).
-    pub fn episodes(&self) -> Vec<EpisodeStats> {
+    pub fn episodes(&self) -> Vec<EpisodeSolves> {
         self.lock().episodes.clone()
     }
 
@@ -257,7 +257,7 @@ impl Planner for MpcPlanner {
         self.episode_start = [r.px as f64, r.py as f64];
         self.path.clear();
         let mut sh = self.shared.lock();
-        sh.episodes.push(EpisodeStats { scenario: env.scenario().id, ..Default::default() });
+        sh.episodes.push(EpisodeSolves { scenario: env.scenario().id, ..Default::default() });
         sh.planned_path.clear();
     }
 
@@ -272,7 +272,7 @@ impl Planner for MpcPlanner {
         let mut sh = self.shared.lock();
         sh.planned_path.clone_from(&self.path);
         if sh.episodes.is_empty() {
-            sh.episodes.push(EpisodeStats { scenario: env.scenario().id, ..Default::default() });
+            sh.episodes.push(EpisodeSolves { scenario: env.scenario().id, ..Default::default() });
         }
         let ep = sh.episodes.last_mut().expect("one episode at least");
         ep.infeasible_steps += stats.infeasible as usize;

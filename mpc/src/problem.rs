@@ -3,7 +3,7 @@
 
 use crowdnav_env::HORIZON as K;
 
-use crate::config::{Dynamics, MdNormaliser, MpcConfig, MpcVariant, Profile, Weights};
+use crate::config::{CostWeights, Dynamics, MdNormaliser, MpcConfig, MpcVariant, Profile};
 
 /// Control variables: v_0…v_{K−1} (m/s), then ω_0…ω_{K−1} (rad/s). Slacks (AEDC) follow.
 pub const N_CTRL: usize = 2 * K;
@@ -88,7 +88,7 @@ pub struct Constraint {
 
 /// The AV's planned positions and their Jacobians with respect to the controls.
 #[derive(Debug, Clone)]
-pub struct Rollout {
+pub struct PlannedPath {
     pub p: [[f64; 2]; K + 1],
     pub theta: [f64; K + 1],
     pub jac: [[[f64; N_CTRL]; 2]; K + 1],
@@ -106,8 +106,8 @@ pub fn sinc(h: f64) -> (f64, f64) {
 }
 
 /// Rolls the unicycle out over the horizon from `pose` with controls `z[..N_CTRL]`.
-pub fn rollout(pose: [f64; 3], z: &[f64], dt: f64, dynamics: Dynamics) -> Rollout {
-    let mut r = Rollout { p: [[0.0; 2]; K + 1], theta: [0.0; K + 1], jac: [[[0.0; N_CTRL]; 2]; K + 1] };
+pub fn rollout(pose: [f64; 3], z: &[f64], dt: f64, dynamics: Dynamics) -> PlannedPath {
+    let mut r = PlannedPath { p: [[0.0; 2]; K + 1], theta: [0.0; K + 1], jac: [[[0.0; N_CTRL]; 2]; K + 1] };
     r.p[0] = [pose[0], pose[1]];
     r.theta[0] = pose[2];
     for j in 0..K {
@@ -155,7 +155,7 @@ pub struct Problem {
     pub goal_scale: f64,
     pub dt: f64,
     pub dynamics: Dynamics,
-    pub weights: Weights,
+    pub weights: CostWeights,
     pub delta_u_weight: f64,
     pub slack_weight: f64,
     pub previous_control: [f64; 2],

@@ -1,6 +1,7 @@
 //! Test metrics of spec `predictor.md` §6: ADE/FDE on the mean (per-window averages, windows
 //! weighted equally), point NLL of the true absolute position under N(P̂, Σ(step)), and ΔESV₁,₂,₃.
 
+pub use crowdnav_env::MeanStd;
 use serde::Serialize;
 
 /// The q values of ΔESV₁,₂,₃.
@@ -52,25 +53,6 @@ pub fn mahalanobis(p: &Point, x: [f64; 2]) -> f64 {
 /// The ESV radius `sqrt(χ²₂.ppf(q)) = sqrt(−2 ln(1 − q))`.
 pub fn esv_radius(q: f64) -> f64 {
     (-2.0 * (1.0 - q).ln()).sqrt()
-}
-
-/// Mean and population standard deviation.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct MeanStd {
-    pub mean: f64,
-    pub std: f64,
-}
-
-impl MeanStd {
-    pub fn of(v: &[f64]) -> MeanStd {
-        if v.is_empty() {
-            return MeanStd { mean: f64::NAN, std: f64::NAN };
-        }
-        let n = v.len() as f64;
-        let mean = v.iter().sum::<f64>() / n;
-        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-        MeanStd { mean, std: var.sqrt() }
-    }
 }
 
 /// Table II metrics.
@@ -130,11 +112,20 @@ impl Accum {
     }
 
     pub fn finish(&self) -> Metrics {
-        let ade = MeanStd::of(&self.ade_w);
-        let fde = MeanStd::of(&self.fde_w);
+        let ade = MeanStd::of(self.ade_w.iter().copied());
+        let fde = MeanStd::of(self.fde_w.iter().copied());
         let points = self.nll.len();
         let desv = [0, 1, 2].map(|k| self.inside[k] as f64 / points.max(1) as f64 - ESV_Q[k]);
-        Metrics { ade: ade.mean, ade_std: ade.std, fde: fde.mean, fde_std: fde.std, nll: MeanStd::of(&self.nll), desv, windows: self.ade_w.len(), points }
+        Metrics {
+            ade: ade.mean,
+            ade_std: ade.std,
+            fde: fde.mean,
+            fde_std: fde.std,
+            nll: MeanStd::of(self.nll.iter().copied()),
+            desv,
+            windows: self.ade_w.len(),
+            points,
+        }
     }
 }
 
