@@ -509,7 +509,7 @@ impl Learner {
             "v{} success {:.2} coll {:.2} | pi {:+.3} V {:.3}{lag}",
             counters.version, line.success_rate, line.collision_rate, stats.policy_loss, stats.value_loss
         ));
-        if self.r.settings.checkpoint_every > 0 && counters.version % self.r.settings.checkpoint_every == 0 {
+        if self.r.settings.checkpoint_every > 0 && counters.version.is_multiple_of(self.r.settings.checkpoint_every) {
             self.checkpoint()?;
         }
         Ok(stats)
