@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::SystemTime;
 
-use crowdnav_env::config::DangerPenalty;
 use crowdnav_env::data_dir::{DATA_DIR_ENV, HBS_FILE};
 use crowdnav_env::{EnvConfig, PredictionMode, Scenario, Split, TrajectoryPredictor};
 use crowdnav_predictor::{DropoutMode, PredictorOptions, PredictorSpec, Pretrained};
@@ -20,44 +19,24 @@ use crate::errors::{config_error, from_env_config, guard};
 /// The split names `split=` accepts, `all` meaning every scenario.
 pub const SPLITS: [&str; 4] = ["train", "validation", "test", "all"];
 
-fn one_of(values: &[&str]) -> String {
-    values.iter().map(|v| format!("'{v}'")).collect::<Vec<_>>().join(", ")
+/// A keyword argument by the name the TOML config uses for the same value (the enum's serde
+/// name, so the two never disagree); the error names the field and the allowed values.
+fn parse_named<T: serde::de::DeserializeOwned>(field: &str, s: &str) -> PyResult<T> {
+    serde_json::from_value(serde_json::Value::String(s.to_string())).map_err(|e| config_error(field, e.to_string().replace('`', "'")))
+}
+
+/// The serde name of a value (what the TOML config writes).
+fn name_of(v: impl serde::Serialize) -> String {
+    serde_json::to_value(v).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
 }
 
 pub fn parse_split(s: &str) -> PyResult<Option<Split>> {
-    match s {
-        "train" => Ok(Some(Split::Train)),
-        "validation" => Ok(Some(Split::Validation)),
-        "test" => Ok(Some(Split::Test)),
-        "all" => Ok(None),
-        _ => Err(config_error("split", format!("'{s}' is not one of {}", one_of(&SPLITS)))),
-    }
-}
-
-fn parse_prediction(s: &str) -> PyResult<PredictionMode> {
-    match s {
-        "none" => Ok(PredictionMode::None),
-        "truth" => Ok(PredictionMode::Truth),
-        "inferred" => Ok(PredictionMode::Inferred),
-        _ => Err(config_error("prediction", format!("'{s}' is not one of {}", one_of(&["none", "truth", "inferred"])))),
-    }
-}
-
-fn parse_danger_penalty(s: &str) -> PyResult<DangerPenalty> {
-    match s {
-        "auto" => Ok(DangerPenalty::Auto),
-        "speed-independent" => Ok(DangerPenalty::SpeedIndependent),
-        "speed-dependent" => Ok(DangerPenalty::SpeedDependent),
-        _ => Err(config_error("danger_penalty", format!("'{s}' is not one of {}", one_of(&["auto", "speed-independent", "speed-dependent"])))),
-    }
-}
-
-fn parse_dropout(field: &str, s: &str) -> PyResult<DropoutMode> {
-    match s {
-        "on" => Ok(DropoutMode::On),
-        "off" => Ok(DropoutMode::Off),
-        "seeded" => Ok(DropoutMode::Seeded),
-        _ => Err(config_error(field, format!("'{s}' is not one of {}", one_of(&["on", "off", "seeded"])))),
+    if s == "all" {
+        Ok(None)
+    } else {
+        parse_named::<Split>("split", s)
+            .map(Some)
+            .map_err(|_| config_error("split", format!("'{s}' is not one of {}", SPLITS.map(|v| format!("'{v}'")).join(", "))))
     }
 }
 
@@ -193,11 +172,11 @@ impl EnvSpec {
                 }
                 (None, None) => {}
             }
-            let mode = prediction.map(parse_prediction).transpose()?;
+            let mode = prediction.map(|p| parse_named::<PredictionMode>("prediction", p)).transpose()?;
             let (file_predictor, file_dropout) = file_run.map_or((None, None), |r| (r.predictor, r.predictor_dropout));
             let dropout = match (predictor_dropout, file_dropout.as_deref()) {
-                (Some(d), _) => parse_dropout("predictor_dropout", d)?,
-                (None, Some(d)) => parse_dropout("config: [run] predictor_dropout", d)?,
+                (Some(d), _) => parse_named("predictor_dropout", d)?,
+                (None, Some(d)) => parse_named("config: [run] predictor_dropout", d)?,
                 (None, None) => DropoutMode::On,
             };
             let names = Pretrained::names();
@@ -230,7 +209,7 @@ impl EnvSpec {
                 (None, _) => {}
             }
             if let Some(d) = danger_penalty {
-                cfg.reward.danger_penalty = parse_danger_penalty(d)?;
+                cfg.reward.danger_penalty = parse_named("danger_penalty", d)?;
             }
             if let Some(h) = human_driver {
                 cfg.human_driver = h;
@@ -283,12 +262,8 @@ impl EnvSpec {
     }
 
     #[getter]
-    fn predictor_dropout(&self) -> Option<&'static str> {
-        self.predictor_dropout.map(|d| match d {
-            DropoutMode::On => "on",
-            DropoutMode::Off => "off",
-            DropoutMode::Seeded => "seeded",
-        })
+    fn predictor_dropout(&self) -> Option<String> {
+        self.predictor_dropout.map(name_of)
     }
 
     #[getter]
@@ -329,12 +304,8 @@ impl EnvSpec {
     }
 
     #[getter]
-    fn danger_penalty(&self) -> &'static str {
-        match self.cfg.reward.danger_penalty {
-            DangerPenalty::Auto => "auto",
-            DangerPenalty::SpeedIndependent => "speed-independent",
-            DangerPenalty::SpeedDependent => "speed-dependent",
-        }
+    fn danger_penalty(&self) -> String {
+        name_of(self.cfg.reward.danger_penalty)
     }
 
     /// The largest |reward| one step can produce (`EnvConfig::reward_bound`).
