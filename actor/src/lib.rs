@@ -166,9 +166,7 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
         );
         // New weights are applied between chunks only; in sync mode the next chunk waits for them.
         // A restarted learner (another incarnation) is followed even to a lower version.
-        let newer = |w: &Option<Weights>| {
-            w.as_ref().is_some_and(|w| (w.learner != held.learner || w.version > held.version) && refused != Some((w.learner, w.version)))
-        };
+        let newer = |w: &Option<Weights>| w.as_ref().is_some_and(|w| w.supersedes(Some(&held)) && refused != Some((w.learner, w.version)));
         if a.sync {
             let (mut waited, mut since_sent) = (Instant::now(), Instant::now());
             loop {

@@ -354,6 +354,30 @@ pub struct Weights {
     pub blob: std::sync::Arc<Vec<u8>>,
 }
 
+impl Weights {
+    /// Whether these weights replace `held`: a higher version of the same learner, or any
+    /// version of another incarnation (a resumed learner numbers on from its checkpoint, which
+    /// may be lower). The one rule every receiver applies.
+    pub fn supersedes(&self, held: Option<&Weights>) -> bool {
+        held.is_none_or(|h| self.learner != h.learner || self.version > h.version)
+    }
+
+    /// Makes these weights the latest of `latest` if they supersede what it holds; true if so.
+    pub fn offer(self, latest: &tokio::sync::watch::Sender<Option<Weights>>) -> bool {
+        latest.send_if_modified(|cur| {
+            let take = self.supersedes(cur.as_ref());
+            if take {
+                *cur = Some(self);
+            }
+            take
+        })
+    }
+}
+
+/// The newest complete weights a receiver holds (the zenoh listener, the gRPC follower), kept
+/// current in the background.
+pub type LatestWeights = tokio::sync::watch::Receiver<Option<Weights>>;
+
 /// Reassembles weight chunks as they arrive (any order, duplicates ignored), writing each piece
 /// straight to its place in the blob, and verifies the digest (by the algorithm the chunks
 /// declare); chunks of an older version than the one being assembled are dropped, unless they
@@ -521,6 +545,21 @@ impl WeightsAssembler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weights_supersede_older_versions_of_their_learner_and_anything_of_another() {
+        let w = |learner, version| Weights { learner, version, blob: std::sync::Arc::new(vec![version as u8]) };
+        assert!(w(1, 0).supersedes(None));
+        assert!(w(1, 5).supersedes(Some(&w(1, 4))));
+        assert!(!w(1, 4).supersedes(Some(&w(1, 4))) && !w(1, 3).supersedes(Some(&w(1, 4))));
+        // A resumed learner (another incarnation) is followed even to a lower version.
+        assert!(w(2, 1).supersedes(Some(&w(1, 9))));
+        let (tx, rx) = tokio::sync::watch::channel(None);
+        assert!(w(1, 3).offer(&tx) && !w(1, 2).offer(&tx) && !w(1, 3).offer(&tx));
+        assert_eq!(rx.borrow().as_ref().map(|w| w.version), Some(3));
+        assert!(w(2, 1).offer(&tx));
+        assert_eq!(rx.borrow().as_ref().map(|w| (w.learner, w.version)), Some((2, 1)));
+    }
 
     #[test]
     fn with_a_key_only_weights_sealed_with_it_for_their_version_and_learner_complete() {

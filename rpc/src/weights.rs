@@ -116,10 +116,7 @@ impl WeightsService for WeightsServer {
     }
 }
 
-pub use crowdnav_proto::Weights;
-
-/// The newest weights a [`follow_weights`] task has received.
-pub type LatestWeights = watch::Receiver<Option<Weights>>;
+pub use crowdnav_proto::{LatestWeights, Weights};
 
 /// Chunks from the server, reassembled and verified into whole versions.
 pub struct WeightsStream {
@@ -176,9 +173,10 @@ pub fn follow_weights(url: &str, opts: ClientOptions, backoff: Backoff, key: Opt
                 while let Some(w) = stream.next().await? {
                     delay = backoff.initial;
                     unreachable_since = None;
-                    if tx.send(Some(w)).is_err() {
+                    if tx.is_closed() {
                         break;
                     }
+                    w.offer(&tx);
                 }
                 anyhow::Ok(())
             }

@@ -475,11 +475,7 @@ impl SharedPool {
     }
 }
 
-pub use crowdnav_proto::Weights;
-
-/// The newest complete weights an actor has received: a higher version of the same learner, or
-/// whatever a new learner incarnation (a resumed learner) publishes.
-pub type LatestWeights = tokio::sync::watch::Receiver<Option<Weights>>;
+pub use crowdnav_proto::{LatestWeights, Weights};
 
 /// The actor's side: a subscriber that reassembles broadcast versions in the background, so the
 /// env-stepping thread only ever swaps in a finished, verified blob.
@@ -587,14 +583,7 @@ fn offer(sink: &Sink, assembler: &Mutex<WeightsAssembler>, chunk: &[u8]) {
                 tracing::warn!("refused weights version {version} of learner {learner} ({} bytes): {why} ({n} refused so far)", blob.len());
                 return;
             }
-            sink.tx.send_if_modified(|cur| {
-                if cur.as_ref().is_none_or(|w| w.learner != learner || version > w.version) {
-                    *cur = Some(Weights { learner, version, blob: Arc::new(blob) });
-                    true
-                } else {
-                    false
-                }
-            });
+            Weights { learner, version, blob: Arc::new(blob) }.offer(&sink.tx);
         }
         Ok(None) => {}
         Err(e) => {
