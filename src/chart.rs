@@ -1,7 +1,7 @@
 //! Charts with real axes (ticks, grid, axis labels, legend), drawn with plotters in the embedded
 //! font and encoded as PNG: the learning curves, the predictor's loss curve, the experiment's
-//! seed-band curves and its interval figure. Every chart is a pure function of its data to PNG
-//! bytes; callers write the file.
+//! seed-band curves and its interval figure, and maps in metres (the predictor figure). Every
+//! chart is a pure function of its data to PNG bytes; callers write the file.
 
 use plotters::coord::Shift;
 use plotters::element::ErrorBar;
@@ -32,7 +32,8 @@ pub(crate) struct Band<'a> {
 pub(crate) use plotters::chart::SeriesLabelPosition as LegendAt;
 
 /// Curves with more points than this are drawn raw and faint under their moving average (a
-/// centred window of `5·(n / DENSE) + 1` points); bands that dense are drawn averaged.
+/// centred window of `5·(n / DENSE) + 1` points); bands that dense are drawn averaged. A dense,
+/// noisy curve drawn thick hides its trend, and plotters' thick polylines spike at sharp turns.
 pub(crate) const DENSE: usize = 200;
 
 /// The centred moving average of `window` points (fewer at the ends).
@@ -212,6 +213,7 @@ pub(crate) fn panels_png(size: (u32, u32), cols: usize, panels: &[Panel]) -> any
 fn draw_panel(area: &DrawingArea<ChartBackend, Shift>, p: &Panel) -> anyhow::Result<()> {
     let band_x = p.bands.iter().flat_map(|b| b.xs.iter().copied());
     let (x0, x1) = extent(p.lines.iter().flat_map(|l| l.xs.iter().copied()).chain(band_x)).unwrap_or((0.0, 1.0));
+    // Steps and epochs start at 0: the axis too, not 5 % before it.
     let x0 = x0.max(0.0).min(x1 - 1e-9);
     let band_y = p.bands.iter().flat_map(|b| b.lo.iter().chain(b.hi.iter()).copied());
     let (y0, y1) = p.y_range.or_else(|| extent(p.lines.iter().flat_map(|l| l.ys.iter().copied()).chain(band_y))).unwrap_or((0.0, 1.0));
