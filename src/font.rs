@@ -17,20 +17,31 @@ fn face() -> &'static FontRef<'static> {
     FACE.get_or_init(|| FontRef::try_from_slice(BYTES).expect("the embedded font parses"))
 }
 
+/// The kerned glyphs of `s` at `px` pixels per em, each with its pen position, and the line's
+/// width: the one layout that measuring and drawing share.
+fn layout(s: &str, px: f32) -> (Vec<(ab_glyph::GlyphId, f32)>, f32) {
+    let f = face().as_scaled(PxScale::from(px));
+    let mut caret = 0.0;
+    let mut last = None;
+    let glyphs = s
+        .chars()
+        .map(|ch| {
+            let id = f.glyph_id(ch);
+            if let Some(prev) = last {
+                caret += f.kern(prev, id);
+            }
+            let at = caret;
+            caret += f.h_advance(id);
+            last = Some(id);
+            (id, at)
+        })
+        .collect();
+    (glyphs, caret)
+}
+
 /// Width in pixels of `s` set at `px` pixels per em.
 pub(crate) fn text_width(s: &str, px: f32) -> f32 {
-    let f = face().as_scaled(PxScale::from(px));
-    let mut last = None;
-    let mut w = 0.0;
-    for ch in s.chars() {
-        let id = f.glyph_id(ch);
-        if let Some(prev) = last {
-            w += f.kern(prev, id);
-        }
-        w += f.h_advance(id);
-        last = Some(id);
-    }
-    w
+    layout(s, px).1
 }
 
 /// Height in pixels of a line at `px` pixels per em: ascent to descent.
@@ -44,18 +55,9 @@ pub(crate) fn line_height(px: f32) -> f32 {
 /// outside the subset come out as the font's empty box.
 pub(crate) fn rasterize(s: &str, px: f32, mut put: impl FnMut(i32, i32, f32)) {
     let font = face();
-    let f = font.as_scaled(PxScale::from(px));
-    let mut caret = 0.0;
-    let mut last = None;
-    for ch in s.chars() {
-        let id = f.glyph_id(ch);
-        if let Some(prev) = last {
-            caret += f.kern(prev, id);
-        }
-        let glyph = id.with_scale_and_position(px, point(caret, f.ascent()));
-        caret += f.h_advance(id);
-        last = Some(id);
-        let Some(outline) = font.outline_glyph(glyph) else { continue };
+    let ascent = font.as_scaled(PxScale::from(px)).ascent();
+    for (id, caret) in layout(s, px).0 {
+        let Some(outline) = font.outline_glyph(id.with_scale_and_position(px, point(caret, ascent))) else { continue };
         let b = outline.px_bounds();
         outline.draw(|gx, gy, coverage| put(b.min.x as i32 + gx as i32, b.min.y as i32 + gy as i32, coverage.clamp(0.0, 1.0)));
     }
