@@ -270,7 +270,7 @@ struct Launch {
 fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Result<crowdnav_learner::RunSummary> {
     let Launch { run_dir, steps, resume, batch_envs, progress, stop } = launch;
     let spec = cfg.run.policy_spec(&cfg.env)?;
-    crowdnav_learner::run::run(crowdnav_learner::LearnerRun {
+    crowdnav_learner::train(crowdnav_learner::LearnerRun {
         run: cfg.run.name.clone(),
         run_dir,
         seed: cfg.run.seed,
@@ -328,14 +328,11 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         cfg.zenoh.listen = args.listen;
     }
     resolve_predictor(&mut cfg.env, &cfg.run)?;
-    let stats = crowdnav_learner::replay_service::run(crowdnav_learner::replay_service::ReplayRun {
+    let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
+    let stats = crowdnav_dataplane::replay_service::serve(crowdnav_dataplane::replay_service::ReplayRun {
         run: cfg.run.name.clone(),
-        steps: cfg.ppo.steps,
-        policy: cfg.run.policy_config(cfg.env.features_per_pedestrian()),
-        env: cfg.env.clone(),
-        settings: cfg.learner.clone(),
+        admission: crowdnav_learner::run::admission(&cfg.learner, cfg.ppo.steps, &policy, &cfg.env, chunk_key(&cfg.run)?),
         zenoh: cfg.zenoh.clone(),
-        chunk_key: chunk_key(&cfg.run)?,
         stop: install_stop_handler(),
     })?;
     println!("{}", serde_json::to_string_pretty(&stats)?);
@@ -364,7 +361,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let set = load_scenarios(data, &cfg.env)?;
     let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
     let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
-    crowdnav_actor::run(crowdnav_actor::ActorRun {
+    crowdnav_actor::collect(crowdnav_actor::ActorRun {
         actor_id: args.actor_id,
         run: cfg.run.name.clone(),
         seed: cfg.run.seed.wrapping_add(1000 * (args.index + 1)),

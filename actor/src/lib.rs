@@ -1,24 +1,23 @@
 //! `crowdnav-actor`: one actor process. It steps a vector of environments (with the configured
 //! predictor), acts with the newest policy it has, and sends T-step rollout chunks to the learner
-//! over zenoh or gRPC (`link.rs`). New weights are reassembled in the background and applied
-//! between chunks only, so a chunk is always collected by a single policy version.
+//! through `crowdnav-dataplane`'s [`ActorLink`] (zenoh or gRPC). New weights are reassembled in
+//! the background and applied between chunks only, so a chunk is always collected by a single
+//! policy version.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
+use crowdnav_dataplane::{ActorLink, Bytes, LatestWeights, Weights, WeightsCheck};
 use crowdnav_env::{EnvConfig, ROBOT_WIDTH, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
-use crowdnav_transport::Weights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-mod link;
-use link::Link;
-pub use link::LinkConfig;
+pub use crowdnav_dataplane::LinkConfig;
 
 /// How an actor reaches its learner.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -117,13 +116,12 @@ pub struct ActorRun {
     pub chunk_key: Option<crowdnav_proto::ChunkKey>,
 }
 
-/// Runs the actor until `stop` is set or the learner says stop.
-pub fn run(a: ActorRun) -> anyhow::Result<()> {
+/// Collects and sends rollout chunks until `stop` is set or the learner says stop.
+pub fn collect(a: ActorRun) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let check_cfg = a.policy.clone();
-    let check: crowdnav_transport::WeightsCheck =
-        Arc::new(move |blob| crowdnav_policy::from_bytes(&check_cfg, blob, &Device::flex()).map(drop).map_err(|e| format!("{e:#}")));
-    let mut link = rt.block_on(Link::open(&a.link, &a.run, &a.actor_id, check, a.chunk_key.clone()))?;
+    let check: WeightsCheck = Arc::new(move |blob| crowdnav_policy::from_bytes(&check_cfg, blob, &Device::flex()).map(drop).map_err(|e| format!("{e:#}")));
+    let mut link = rt.block_on(ActorLink::open(&a.link, &a.run, &a.actor_id, check, a.chunk_key.clone()))?;
     let learner_stop = link.learner_stop();
     let stopped = || a.stop.load(Ordering::Relaxed) || learner_stop.load(Ordering::Relaxed);
     let deadline = Duration::from_secs_f64(a.settings.connect_timeout_s);
@@ -146,11 +144,11 @@ pub fn run(a: ActorRun) -> anyhow::Result<()> {
     let mut refused: Option<(u64, u64)> = None;
     let t_start = Instant::now();
     while !stopped() {
-        let chunk = collect(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
+        let chunk = collect_chunk(&mut venv, &model, &device, &mut h, &mut masks, &mut rng, a.steps);
         env_steps += (a.steps * b) as u64;
         let version = held.version;
         let msg = chunk.into_message(&a.actor_id, inc, sequence, version, hidden);
-        let bytes = crowdnav_rpc::Bytes::from(match &a.chunk_key {
+        let bytes = Bytes::from(match &a.chunk_key {
             Some(key) => crowdnav_proto::encode_signed(msg, key),
             None => msg.encode_to_vec(),
         });
@@ -234,7 +232,7 @@ fn unless_stopped<T>(rt: &tokio::runtime::Runtime, stopped: &dyn Fn() -> bool, f
 }
 
 /// The newest weights: their identity (blob dropped) and the network built from them.
-fn load_latest(latest: &crowdnav_transport::LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(Weights, PolicyNet)> {
+fn load_latest(latest: &LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(Weights, PolicyNet)> {
     let w = latest.borrow().clone().ok_or_else(|| anyhow::anyhow!("no weights yet"))?;
     let model = crowdnav_policy::from_bytes(cfg, &w.blob, device)?;
     Ok((Weights { blob: Arc::default(), ..w }, model))
@@ -260,7 +258,7 @@ struct Chunk {
 }
 
 /// Collects one chunk (spec §6's rollout loop), carrying the GRU state and masks across chunks.
-fn collect(venv: &mut VecEnv, model: &PolicyNet, device: &Device, h: &mut Vec<f32>, masks: &mut [f32], rng: &mut ChaCha8Rng, steps: usize) -> Chunk {
+fn collect_chunk(venv: &mut VecEnv, model: &PolicyNet, device: &Device, h: &mut Vec<f32>, masks: &mut [f32], rng: &mut ChaCha8Rng, steps: usize) -> Chunk {
     let b = venv.len();
     let log_std: Vec<f32> = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
     let mut c = Chunk {

@@ -292,7 +292,7 @@ struct Proximal {
 /// ```
 /// use burn::tensor::Device;
 /// use crowdnav_learner::ppo::{Ppo, PpoConfig};
-/// use crowdnav_learner::ppo_bench::recorded_chunk;
+/// use crowdnav_learner::recorded_chunk;
 /// use crowdnav_policy::PolicyConfig;
 ///
 /// // The `fast` network over 42-wide (UAW-PCG) pedestrian rows, trained on the autodiff device.
@@ -679,7 +679,7 @@ mod tests {
         let mut sync = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
         let mut lagged = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
         let actor_view = sync.model.valid();
-        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&actor_view, &pc, 5, i, 3, 4)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&actor_view, &pc, 5, i, 3, 4)).collect();
         let old: Vec<Rollout> = batch.iter().map(|r| Rollout { policy_version: 3, ..r.clone() }).collect();
         let a = sync.update(&batch, 5);
         let b = lagged.update(&old, 5);
@@ -700,7 +700,7 @@ mod tests {
         let pc = PolicyConfig::fast(14);
         let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
         let behaviour = pc.init(99, &Device::flex());
-        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&behaviour, &pc, 4, i, 3, 4)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&behaviour, &pc, 4, i, 3, 4)).collect();
         let s = ppo.update(&batch, 5);
         assert_eq!(s.policy_lag_max, 1);
         assert!(s.behaviour_log_ratio_abs > 1e-3, "{s:?}");
@@ -723,7 +723,7 @@ mod tests {
         assert_eq!(ls(&paper), vec![0.0, 0.0]);
         assert_eq!(ls(&narrow), vec![-1.0, -1.0]);
         // The same seed gives the same weights otherwise: the means agree.
-        let r = crate::ppo_bench::recorded_chunk(&paper.model.valid(), &pc, 0, 1, 3, 4);
+        let r = crate::recorded_chunk(&paper.model.valid(), &pc, 0, 1, 3, 4);
         let (a, b) = (paper.proximal(&paper.model.valid(), &r), narrow.proximal(&narrow.model.valid(), &r));
         assert_eq!(a.values, b.values);
         assert_ne!(a.logp, b.logp);
@@ -736,7 +736,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let mut scaled = Ppo::new(PpoConfig { reward_scale: 0.25, ..PpoConfig::default() }, pc.clone(), 11, dev.clone());
         let mut plain = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
-        let batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&plain.model.valid(), &pc, 5, i, 3, 4)).collect();
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&plain.model.valid(), &pc, 5, i, 3, 4)).collect();
         let quartered: Vec<Rollout> = batch.iter().map(|r| Rollout { rewards: r.rewards.iter().map(|x| x * 0.25).collect(), ..r.clone() }).collect();
         let (a, b) = (scaled.update(&batch, 5), plain.update(&quartered, 5));
         assert_eq!((a.policy_loss, a.value_loss), (b.policy_loss, b.value_loss));
@@ -752,7 +752,7 @@ mod tests {
         let pc = PolicyConfig::fast(14);
         let dev = Device::flex().autodiff();
         let mut ppo = Ppo::new(PpoConfig::default(), pc.clone(), 3, dev);
-        let mut r = crate::ppo_bench::recorded_chunk(&ppo.model.valid(), &pc, 0, 1, 3, 4);
+        let mut r = crate::recorded_chunk(&ppo.model.valid(), &pc, 0, 1, 3, 4);
         r.rewards[5] = 3e38; // finite (admission bounds refuse it; this is the second line); its square is not
         let stats = ppo.update(&[r.clone()], 0);
         // Every epoch has the extreme sequence in one minibatch: that step, and only it, goes.
@@ -772,7 +772,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let mut first = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev.clone());
         let mut second = Ppo::new(PpoConfig::default(), pc.clone(), 11, dev);
-        let mut batch: Vec<Rollout> = (0..2).map(|i| crate::ppo_bench::recorded_chunk(&first.model.valid(), &pc, 5, i, 3, 4)).collect();
+        let mut batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&first.model.valid(), &pc, 5, i, 3, 4)).collect();
         batch[1].actor_id = "other".into();
         let a = first.update(&batch, 5);
         batch.reverse();

@@ -15,13 +15,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use burn::tensor::{Bytes, Device};
+pub use crowdnav_dataplane::RolloutsFrom;
+use crowdnav_dataplane::{LearnerLink, LearnerLinkConfig};
 use crowdnav_env::EnvConfig;
 use crowdnav_policy::{PolicyConfig, PolicySpec};
 use crowdnav_proto::{EpisodeStats, Seal};
 use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout};
-use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerTls, Services, StatusSnapshot, WeightsHub};
-use crowdnav_transport::zenoh::{handlers::FifoChannelHandler, pubsub::Subscriber, sample::Sample};
-use crowdnav_transport::{Keys, WeightsBroadcaster, ZenohConfig};
+use crowdnav_rpc::{ServerConfig, ServerTls, Services, StatusSnapshot};
+use crowdnav_transport::ZenohConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Counters, Manifest};
@@ -57,15 +58,6 @@ pub struct LearnerSettings {
     /// Say once, naming the silent actors, when no full batch has come for this many seconds
     /// (a dead actor stalls a sync-mode run).
     pub stall_warn_s: f64,
-}
-
-/// `[learner] rollouts_from`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RolloutsFrom {
-    #[default]
-    Actors,
-    Replay,
 }
 
 impl Default for LearnerSettings {
@@ -152,44 +144,6 @@ pub fn admission(
     )
 }
 
-/// Where rollout chunks come from: the zenoh subscriber, and the gRPC rollout service when it is
-/// on. Both give `(source, bytes)` for the same admission.
-struct Ingest {
-    zenoh: Subscriber<FifoChannelHandler<Sample>>,
-    grpc: Option<RolloutReceiver>,
-}
-
-impl Ingest {
-    /// Waits up to `timeout` for one chunk from either source and hands it to `admit`. Without
-    /// gRPC this blocks on zenoh's channel directly, exactly as before gRPC existed; with it,
-    /// both channels are awaited together on the runtime (no polling).
-    fn next(&mut self, rt: &tokio::runtime::Runtime, timeout: Duration, mut admit: impl FnMut(&str, &[u8])) -> anyhow::Result<()> {
-        let Some(grpc) = &mut self.grpc else {
-            match self.zenoh.recv_timeout(timeout) {
-                Ok(Some(sample)) => admit(sample.key_expr().as_ref(), &sample.payload().to_bytes()),
-                Ok(None) => {}
-                Err(e) => anyhow::bail!("rollout subscriber closed: {e}"),
-            }
-            return Ok(());
-        };
-        let zenoh = &self.zenoh;
-        rt.block_on(async {
-            tokio::select! {
-                sample = zenoh.recv_async() => {
-                    let sample = sample.map_err(|e| anyhow::anyhow!("rollout subscriber closed: {e}"))?;
-                    admit(sample.key_expr().as_ref(), &sample.payload().to_bytes());
-                }
-                item = grpc.recv() => {
-                    let (source, bytes) = item.context("the gRPC rollout service stopped")?;
-                    admit(&source, &bytes);
-                }
-                _ = tokio::time::sleep(timeout) => {}
-            }
-            anyhow::Ok(())
-        })
-    }
-}
-
 /// Everything the learner needs.
 pub struct LearnerRun {
     pub run: String,
@@ -253,7 +207,7 @@ struct MetricsLine<'a> {
 
 /// Trains until the step budget is reached or `stop` is raised: [`Learner::open`], then
 /// [`Learner::next_batch`] → [`Learner::step`] until done, then [`Learner::close`].
-pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
+pub fn train(r: LearnerRun) -> anyhow::Result<RunSummary> {
     let mut learner = Learner::open(r)?;
     while !learner.done() {
         let Some(batch) = learner.next_batch()? else { break };
@@ -262,20 +216,14 @@ pub fn run(r: LearnerRun) -> anyhow::Result<RunSummary> {
     learner.close()
 }
 
-/// One learner process: its PPO state and counters, its replay store, and its faces to the
+/// One learner process: its PPO state and counters, its replay store, and its link to the
 /// actors (zenoh, and gRPC when configured).
 pub struct Learner {
     r: LearnerRun,
-    rt: tokio::runtime::Runtime,
-    keys: Keys,
     ppo: Ppo,
     counters: Counters,
     store: ReplayStore,
-    session: crowdnav_transport::zenoh::Session,
-    broadcaster: WeightsBroadcaster,
-    ingest: Ingest,
-    hub: Option<WeightsHub>,
-    server: Option<crowdnav_rpc::ServerHandle>,
+    link: LearnerLink,
     status: crowdnav_rpc::SharedStatus,
     metrics: std::fs::File,
     bar: indicatif::ProgressBar,
@@ -294,8 +242,6 @@ impl Learner {
     pub fn open(r: LearnerRun) -> anyhow::Result<Learner> {
         r.ppo.validate()?;
         std::fs::create_dir_all(&r.run_dir).with_context(|| format!("cannot create {}", r.run_dir.display()))?;
-        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-        let keys = Keys::new(&r.run)?;
         let device = Device::flex().autodiff();
 
         // Model, optimizer and counters: fresh, or from the latest checkpoint.
@@ -329,33 +275,27 @@ impl Learner {
         let mut store = ReplayStore::new(admission(&r.settings, r.ppo.steps, &r.spec.network, &r.spec.env, r.chunk_key.clone()));
         store.set_version(counters.version);
 
-        let (session, broadcaster, subscriber) = rt.block_on(async {
-            let session = crowdnav_transport::open(&r.zenoh).await?;
-            let b = WeightsBroadcaster::new(&session, &keys, Seal::of(r.integrity, r.chunk_key.as_ref()), r.zenoh.shared_memory_in_use()).await?;
-            let from = match r.settings.rollouts_from {
-                RolloutsFrom::Actors => keys.all_rollouts(),
-                RolloutsFrom::Replay => keys.all_admitted(),
-            };
-            let s = crowdnav_transport::chunk_subscriber(&session, from, r.settings.ingest_capacity.max(1)).await?;
-            anyhow::Ok((session, b, s))
-        })?;
         // The gRPC face, when configured: the same chunks, weights and checkpoints as over zenoh,
         // plus the status that `crowdnav status` shows (kept current either way: it is cheap).
         let status = StatusSnapshot::shared(&r.run);
-        let (server, grpc_rollouts, hub) = match r.settings.grpc_server_config()? {
+        let grpc = match r.settings.grpc_server_config()? {
             Some(config) => {
                 let root = r.run_dir.join(checkpoint::DIR);
                 // `List` and `Watch` answer "none yet" instead of failing before the first checkpoint.
                 std::fs::create_dir_all(&root).with_context(|| format!("cannot create {}", root.display()))?;
-                let (tx, rx) = crowdnav_rpc::rollout_channel(r.settings.ingest_capacity);
-                let hub = WeightsHub::new(Seal::of(r.integrity, r.chunk_key.as_ref()));
-                let services = Services { checkpoints: Some(root), rollouts: Some(tx), weights: Some(hub.clone()), status: Some(status.clone()) };
-                let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
-                tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());
-                (Some(server), Some(rx), Some(hub))
+                Some((config, Services { checkpoints: Some(root), status: Some(status.clone()), ..Services::default() }))
             }
-            None => (None, None, None),
+            None => None,
         };
+        let link = LearnerLink::open(LearnerLinkConfig {
+            run: r.run.clone(),
+            zenoh: r.zenoh.clone(),
+            rollouts_from: r.settings.rollouts_from,
+            ingest_capacity: r.settings.ingest_capacity,
+            seal: Seal::of(r.integrity, r.chunk_key.as_ref()),
+            chunk_key: r.chunk_key.clone(),
+            grpc,
+        })?;
 
         let metrics_path = r.run_dir.join("metrics.jsonl");
         let metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
@@ -364,16 +304,10 @@ impl Learner {
         bar.set_position(counters.env_steps);
         let spec_json = serde_json::to_value(&r.spec)?;
         let learner = Learner {
-            rt,
-            keys,
             ppo,
             counters,
             store,
-            session,
-            broadcaster,
-            ingest: Ingest { zenoh: subscriber, grpc: grpc_rollouts },
-            hub,
-            server,
+            link,
             status,
             metrics,
             bar,
@@ -401,13 +335,9 @@ impl Learner {
         self.counters.env_steps >= self.r.total_env_steps || self.r.stop.load(Ordering::Relaxed)
     }
 
-    /// Sends the current weights to the actors (zenoh, and the gRPC hub when there is one).
+    /// Sends the current weights to the actors.
     fn publish(&self) -> anyhow::Result<()> {
-        let blob = crowdnav_policy::to_bytes(&self.ppo.model)?;
-        if let Some(hub) = &self.hub {
-            hub.publish(self.counters.version, &blob);
-        }
-        self.rt.block_on(self.broadcaster.publish(self.counters.version, &blob)).map(drop)
+        self.link.publish(self.counters.version, &crowdnav_policy::to_bytes(&self.ppo.model)?)
     }
 
     /// Ingests chunks until a full batch of the current version is there; `None` when told to
@@ -435,7 +365,7 @@ impl Learner {
                 );
             }
             let (store, status) = (&mut self.store, &self.status);
-            self.ingest.next(&self.rt, Duration::from_millis(200), |source, bytes| {
+            self.link.next_chunk(Duration::from_millis(200), |source, bytes| {
                 let admitted = store.admit_bytes(source, bytes);
                 let mut s = status.lock().expect("status lock");
                 s.record_admission(source, &admitted);
@@ -543,10 +473,6 @@ impl Learner {
             self.checkpoint()?;
         }
         let last_checkpoint = self.last_checkpoint.clone().or_else(|| checkpoint::resolve(&self.r.run_dir).ok());
-        let _ = self.rt.block_on(crowdnav_transport::send_stop(&self.session, &self.keys, self.r.chunk_key.as_ref()));
-        if let Some(server) = self.server.take() {
-            self.rt.block_on(server.shutdown())?;
-        }
         let wall = self.start.elapsed().as_secs_f64();
         let counters = self.counters;
         let summary = RunSummary {
@@ -555,9 +481,8 @@ impl Learner {
             env_steps_per_s: (counters.env_steps - self.start_steps) as f64 / wall.max(1e-9),
             last_checkpoint,
         };
+        self.link.close()?;
         tracing::info!("learner done: {:?}", summary);
-        let session = self.session;
-        self.rt.block_on(async { session.close().await.ok() });
         Ok(summary)
     }
 }

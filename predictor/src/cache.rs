@@ -99,7 +99,7 @@ impl ExactCache {
         if !missing.is_empty() {
             let groups: Vec<Group> = missing.iter().map(|&r| request_group_without_av(&requests[r])).collect();
             let mut trace: Vec<StepRecord> = Vec::new();
-            engine.run(&groups, dropout, &mut Vec::new(), Some(&mut trace));
+            engine.predict(&groups, dropout, &mut Vec::new(), Some(&mut trace));
             let mut filled: Vec<Entry> = groups.iter().map(|g| vec![None; STEPS * g.n()]).collect();
             for t in &trace {
                 filled[t.group][t.step * groups[t.group].n() + t.row] = Some(t.io);

@@ -101,7 +101,7 @@ impl PcgPredictor {
         let groups: Vec<Group> = requests.iter().map(request_group).collect();
         let mut engine = self.engine();
         let mut preds = Vec::new();
-        engine.run(&groups, self.dropout_for_call(), &mut preds, None);
+        engine.predict(&groups, self.dropout_for_call(), &mut preds, None);
         self.give_back(engine);
         for (req, (p, o)) in requests.iter().zip(preds.iter().zip(out.iter_mut())) {
             write_forecasts(req, p, o);

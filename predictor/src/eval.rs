@@ -39,7 +39,7 @@ pub fn evaluate(net: &FastNet, windows: &[&Window], dropout: Dropout, samples: u
         for chunk in windows.chunks(64) {
             let groups: Vec<_> = chunk.iter().map(|w| window_group(w, inside, [WINDOW_KEY, w.start as u64])).collect();
             let mut out = Vec::new();
-            engine.run(&groups, d, &mut out, None);
+            engine.predict(&groups, d, &mut out, None);
             per_window.extend(out);
         }
         all.push(per_window);

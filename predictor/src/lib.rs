@@ -10,7 +10,6 @@
 //! * [`env_predictor`] + [`cache`]: the simulator's `inferred` mode with exact caching;
 //! * `crowdnav predictor train|eval` and `crowdnav bench predictor` live in the binary (`src/predictor/`).
 
-pub mod bench;
 pub mod cache;
 pub mod data;
 pub mod env_predictor;

@@ -234,9 +234,9 @@ impl Engine {
         }
     }
 
-    /// Runs the rollout for all `groups`; `out[g]` gets one prediction per row present in frame 5,
+    /// Predicts every group of `groups`; `out[g]` gets one prediction per row present in frame 5,
     /// in row order. `trace`, if given, receives every step's inputs and outputs.
-    pub fn run(&mut self, groups: &[Group], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>, trace: Option<&mut Vec<StepRecord>>) {
+    pub fn predict(&mut self, groups: &[Group], dropout: Dropout, out: &mut Vec<Vec<PedPrediction>>, trace: Option<&mut Vec<StepRecord>>) {
         self.rollout(groups, None, dropout, out, trace);
     }
 

@@ -55,7 +55,7 @@ pub fn run(args: Args, data: Option<&Path>) -> anyhow::Result<()> {
         let params = PredictorSpec::parse(name)?.params(data)?;
         let mut out = Vec::new();
         let dropout = args.dropout.with_seed(1);
-        Engine::new(FastNet::new(&params)).run(&[window_group(w, Inside::Skip, [WINDOW_KEY, w.start as u64])], dropout, &mut out, None);
+        Engine::new(FastNet::new(&params)).predict(&[window_group(w, Inside::Skip, [WINDOW_KEY, w.start as u64])], dropout, &mut out, None);
         let label = Pretrained::parse(name).map_or(name.clone(), |p| p.name().to_string());
         predictions.push((label, out.pop().unwrap_or_default()));
     }

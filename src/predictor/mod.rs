@@ -2,6 +2,7 @@
 //! `crowdnav-predictor` ([`PredictorCommand`] with [`run`], [`BenchArgs`] with [`run_bench`]) and
 //! its pictures ([`figure`]: the predictor figure; the loss curve through [`crate::chart`]).
 
+mod bench;
 pub mod figure;
 
 use std::io::Write;
@@ -346,7 +347,7 @@ fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
 /// Runs `crowdnav bench predictor`.
 pub fn run_bench(a: BenchArgs) -> anyhow::Result<()> {
     let dir = data_dir(a.data.as_deref())?;
-    let r = crowdnav_predictor::bench::run(&dir, a.predictor, a.envs, a.steps)?;
+    let r = bench::measure(&dir, a.predictor, a.envs, a.steps)?;
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&r)?),
         Format::Table => {

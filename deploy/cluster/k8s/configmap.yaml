@@ -1,6 +1,6 @@
 # The run's configuration, mounted at /etc/crowdnav in every pod: deploy/cluster's router.toml,
 # learner.toml and actor.toml verbatim (the router's Service is named crowdnav-router, the
-# address they connect to). tests/cluster_netns.rs checks the copies match; after editing those
+# address they connect to). tests/e2e/cluster_netns.rs checks the copies match; after editing those
 # files regenerate this one with
 #   kubectl create configmap crowdnav-config -n crowdnav --from-file=deploy/cluster/router.toml \
 #     --from-file=deploy/cluster/learner.toml --from-file=deploy/cluster/actor.toml --dry-run=client -o yaml
@@ -27,7 +27,7 @@ data:
     # `crowdnav router` as zenoh clients.
     #   crowdnav learner --config /etc/crowdnav/learner.toml --run-dir /var/lib/crowdnav/runs/cluster
     # Everything but [zenoh] must be identical in actor.toml (the network, the observation width and
-    # the rollout length have to agree); tests/cluster_netns.rs checks that the two files do.
+    # the rollout length have to agree); tests/e2e/cluster_netns.rs checks that the two files do.
 
     [run]
     name = "cluster"          # zenoh keys crowdnav/cluster/...: one name per concurrent run

@@ -16,9 +16,8 @@ use crowdnav_env::scenario::{AgentArrays, Scenario};
 use crowdnav_env::{EnvConfig, GoalSeek, Planner, PredictionMode, Split, VecEnv};
 use serde::Serialize;
 
-use crate::env_predictor::{PcgPredictor, PredictorOptions, load_predictor};
-use crate::rollout::DropoutMode;
-use crate::weights::Pretrained;
+use crowdnav_predictor::env_predictor::{PcgPredictor, PredictorOptions, load_predictor};
+use crowdnav_predictor::{DropoutMode, Pretrained};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchResult {
@@ -61,7 +60,7 @@ fn env_config(uaw: bool) -> EnvConfig {
     EnvConfig { prediction: PredictionMode::Inferred, uncertainty_aware: uaw, ..Default::default() }
 }
 
-pub fn run(data_dir: &Path, model: Pretrained, envs: usize, steps: usize) -> anyhow::Result<BenchResult> {
+pub fn measure(data_dir: &Path, model: Pretrained, envs: usize, steps: usize) -> anyhow::Result<BenchResult> {
     let cfg = env_config(model.uncertainty_aware());
     let set = crowdnav_env::load_scenarios(&data_dir.join(crowdnav_env::data_dir::HBS_FILE), &cfg)?;
 

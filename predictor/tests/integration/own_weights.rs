@@ -2,9 +2,7 @@
 //! and keep the test-split metrics the README states for them, so a worse or broken file cannot
 //! replace them unnoticed.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use crowdnav_predictor::data::WindowSplit;
 use crowdnav_predictor::fast::FastNet;
 use crowdnav_predictor::grid::Inside;

@@ -4,13 +4,11 @@
 //! server, and a client without the token is refused with a message saying what to do. Chunks
 //! and weights are checked with BLAKE3 here (`[run] integrity = "blake3"`).
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use common::{Proc, data_dir, free_port, metrics, temp_dir, wait_until};
+use crate::common::{Proc, data_dir, free_port, metrics, temp_dir, wait_until};
 
 const LIMIT: Duration = Duration::from_secs(180);
 const TOKEN: &str = "an-e2e-grpc-token";
@@ -43,7 +41,7 @@ fn actors_train_over_grpc_and_the_cli_lists_pulls_and_evaluates_its_checkpoints(
     let (grpc_port, zenoh_port) = (free_port(), free_port());
     let url = format!("http://127.0.0.1:{grpc_port}");
     let learner_section = format!("checkpoint_every = 2\ngrpc_listen = \"127.0.0.1:{grpc_port}\"\ngrpc_token_file = {token:?}");
-    let cfg = common::config(&dir, "grpc", 2, &learner_section);
+    let cfg = crate::common::config(&dir, "grpc", 2, &learner_section);
     // The actors' side of the same file: the transport, the learner's URL and the token. And
     // keyed BLAKE3 / BLAKE3 for chunk MACs and weights digests (the zenoh tests keep SHA-256):
     // nothing rejected below shows both sides agree.

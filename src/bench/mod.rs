@@ -1,5 +1,8 @@
 //! `crowdnav bench`: throughput measurements printed as tables or JSON.
 
+mod ingest;
+mod ppo;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -164,7 +167,7 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
     let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
     let mut reports = Vec::new();
     for n in networks {
-        reports.push(crowdnav_learner::ppo_bench::run(&crowdnav_learner::ppo_bench::PpoBench {
+        reports.push(ppo::measure(&ppo::PpoBench {
             name: n.name().into(),
             network: n.config(a.width),
             ppo: ppo.clone(),
@@ -199,7 +202,7 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
 }
 
 fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
-    let r = crowdnav_learner::ingest_bench::run(&crowdnav_learner::ingest_bench::IngestBench {
+    let r = ingest::measure(&ingest::IngestBench {
         actors: a.actors,
         envs: a.envs,
         steps: a.steps,
@@ -413,7 +416,7 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     let flops_acting = policy.flops_per_step(&[4]) as f64;
     let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };
     let flops_ppo = cfg.ppo.epochs as f64 * 3.0 * flops_acting;
-    let gflops = crowdnav_learner::ppo_bench::matmul_gflops(256, 256);
+    let gflops = ppo::matmul_gflops(256, 256);
     let floor = gflops * 1e9 / (flops_acting + flops_prediction + flops_ppo);
     let report = TrainReport {
         benchmark: "train",

@@ -1,8 +1,6 @@
 //! What the end-to-end tests share: the data directory, scratch directories, run configs, and
 //! `crowdnav` child processes that are killed when a test fails.
 
-#![allow(dead_code)] // each test binary uses a different part
-
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

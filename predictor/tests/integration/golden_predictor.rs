@@ -3,9 +3,7 @@
 //! plus the published full-test-set dropout-off numbers (README §5.2, `predictor.md` §9 item 6)
 //! and the checkpoint fingerprints (`predictor_checkpoint.md` §6).
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use crowdnav_predictor::data::{OBS, STEPS, Window};
 use crowdnav_predictor::fast::FastNet;
 use crowdnav_predictor::grid::{self, Inside};
@@ -148,7 +146,7 @@ fn closed_loop_from_raw_positions() {
     let groups: Vec<Group> = windows.iter().map(|w| window_group(w, Inside::Skip, [0, w.index as u64])).collect();
     let mut out = Vec::new();
     let mut trace: Vec<StepRecord> = Vec::new();
-    engine.run(&groups, Dropout::Off, &mut out, Some(&mut trace));
+    engine.predict(&groups, Dropout::Off, &mut out, Some(&mut trace));
     let mut worst = 0.0f32;
     for (gi, gw) in gws.iter().enumerate() {
         let pred = &gw["pred"];

@@ -15,37 +15,31 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crowdnav_env::EnvConfig;
-use crowdnav_policy::PolicyConfig;
-use crowdnav_replay::{ReplayStats, ReplayStore};
+use crowdnav_replay::{AdmissionConfig, ReplayStats, ReplayStore};
 use crowdnav_transport::{Keys, ZenohConfig};
 
-use crate::run::{LearnerSettings, admission};
-
-/// Everything the service needs (the run's `[learner]` limits and shapes, its zenoh settings).
+/// Everything the service needs: the run's name and zenoh settings, and the learner's admission
+/// (`crowdnav_learner::admission`, the run's shapes and limits).
 pub struct ReplayRun {
     pub run: String,
-    pub steps: usize,
-    pub policy: PolicyConfig,
-    /// The env the actors run: admission's value bounds come from it.
-    pub env: EnvConfig,
-    pub settings: LearnerSettings,
+    pub admission: AdmissionConfig,
     pub zenoh: ZenohConfig,
-    pub chunk_key: Option<crowdnav_proto::ChunkKey>,
     pub stop: Arc<AtomicBool>,
 }
 
-pub fn run(r: ReplayRun) -> anyhow::Result<ReplayStats> {
+/// Admits and forwards chunks until `stop` is set; returns what it admitted and rejected.
+pub fn serve(r: ReplayRun) -> anyhow::Result<ReplayStats> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let keys = Keys::new(&r.run)?;
     // Every version is inside the window: the learner checks it (see the module doc).
-    let mut limits = admission(&r.settings, r.steps, &r.policy, &r.env, r.chunk_key.clone());
+    let mut limits = r.admission;
     limits.max_policy_lag = u64::MAX;
+    let capacity = limits.capacity.max(1);
     let mut store = ReplayStore::new(limits);
     store.set_version(u64::MAX / 2);
     let (session, subscriber) = rt.block_on(async {
         let session = crowdnav_transport::open(&r.zenoh).await?;
-        let subscriber = crowdnav_transport::rollout_subscriber(&session, &keys, r.settings.ingest_capacity.max(1)).await?;
+        let subscriber = crowdnav_transport::rollout_subscriber(&session, &keys, capacity).await?;
         anyhow::Ok((session, subscriber))
     })?;
     let mut publishers = HashMap::new();

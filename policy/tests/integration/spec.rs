@@ -7,7 +7,7 @@ use crowdnav_policy::{InputFrame, Network, PolicySpec, PredictorRef};
 use crowdnav_predictor::DropoutMode;
 
 fn format1() -> Manifest {
-    serde_json::from_str(include_str!("fixtures/manifest_format1.json")).unwrap()
+    serde_json::from_str(include_str!("../fixtures/manifest_format1.json")).unwrap()
 }
 
 #[test]

@@ -2,13 +2,11 @@
 //! and restarted, the learner killed with SIGKILL and resumed, and the learner dying in the
 //! middle of a checkpoint write.
 
-mod common;
-
 use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{Proc, config, free_port, metrics, temp_dir, wait_until};
+use crate::common::{Proc, config, free_port, metrics, temp_dir, wait_until};
 
 const LIMIT: Duration = Duration::from_secs(180);
 

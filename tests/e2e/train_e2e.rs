@@ -1,14 +1,12 @@
 //! End-to-end: `crowdnav train` with real actor processes over real zenoh on loopback.
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::{data_dir, metrics, temp_dir};
+use crate::common::{data_dir, metrics, temp_dir};
 
 fn config(dir: &Path, name: &str, actors: usize) -> std::path::PathBuf {
-    common::config(dir, name, actors, "checkpoint_every = 2")
+    crate::common::config(dir, name, actors, "checkpoint_every = 2")
 }
 
 fn train(config: &Path, run_dir: &Path, steps: u64, resume: bool) {
@@ -136,7 +134,7 @@ fn same_seed_gives_identical_losses_with_one_actor_and_with_two() {
 #[test]
 fn async_mode_trains_on_lagged_chunks_and_reports_the_lag() {
     let dir = temp_dir("async");
-    let cfg = common::config(&dir, "async", 2, "checkpoint_every = 100\nmax_policy_lag = 2");
+    let cfg = crate::common::config(&dir, "async", 2, "checkpoint_every = 100\nmax_policy_lag = 2");
     let run = dir.join("run");
     train(&cfg, &run, 32 * 6, false);
     let m = metrics(&run);

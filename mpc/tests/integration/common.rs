@@ -1,8 +1,6 @@
 //! Hand-made worlds for the MPC tests: tracks written as an HBS CSV and run through the env's real
 //! loader (as the env's own testkit does), and a constant-velocity predictor with chosen Σ.
 
-#![allow(dead_code)]
-
 use std::sync::Arc;
 
 use crowdnav_env::{CrowdEnv, EnvConfig, HORIZON, PedestrianForecast, PredictionMode, PredictionRequest, Scenario, TrajectoryPredictor};
@@ -96,7 +94,7 @@ pub struct Run {
     pub infeasible_flags: usize,
 }
 
-pub fn run(variant: MpcVariant, cfg: MpcConfig, mut env: CrowdEnv) -> Run {
+pub fn drive(variant: MpcVariant, cfg: MpcConfig, mut env: CrowdEnv) -> Run {
     use crowdnav_env::Planner;
     let mut planner = MpcPlanner::new(variant, cfg);
     let handle = planner.handle();

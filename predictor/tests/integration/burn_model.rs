@@ -2,10 +2,8 @@
 //! fast path with it (dropout off and with masks), and the training losses against hand-computed
 //! values.
 
-mod common;
-
+use crate::common::*;
 use burn::tensor::{Device, Tensor, TensorData};
-use common::*;
 use crowdnav_predictor::Pretrained;
 use crowdnav_predictor::data::STEPS;
 use crowdnav_predictor::fast::FastNet;

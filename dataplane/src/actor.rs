@@ -1,6 +1,6 @@
-//! The actor's two ways to its learner — zenoh (the default) or gRPC (`[actor] transport =
-//! "grpc"`, for sites where zenoh cannot run) — behind the few operations the env loop needs, so
-//! the loop itself is written once.
+//! The actor's side: its two ways to the learner — zenoh (the default) or gRPC (`[actor]
+//! transport = "grpc"`, for sites where zenoh cannot run) — behind the few operations the env
+//! loop needs, so the loop itself is written once.
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -21,7 +21,9 @@ pub enum LinkConfig {
 }
 
 /// An open link: chunks out, the newest weights in (reassembled in the background).
-pub(crate) enum Link {
+pub struct ActorLink(Way);
+
+enum Way {
     Zenoh {
         session: zenoh::Session,
         keys: Keys,
@@ -39,48 +41,42 @@ pub(crate) enum Link {
     },
 }
 
-impl Link {
+impl ActorLink {
     /// `check` refuses zenoh weights the actor cannot use (over gRPC the token and TLS stand
     /// between the actor and strangers); `key` (the run's shared key, when set) is the one the
     /// learner's weights and control messages must be sealed with.
-    pub(crate) async fn open(
-        config: &LinkConfig,
-        run: &str,
-        actor_id: &str,
-        check: WeightsCheck,
-        key: Option<crowdnav_proto::ChunkKey>,
-    ) -> anyhow::Result<Link> {
-        Ok(match config {
+    pub async fn open(config: &LinkConfig, run: &str, actor_id: &str, check: WeightsCheck, key: Option<crowdnav_proto::ChunkKey>) -> anyhow::Result<ActorLink> {
+        Ok(ActorLink(match config {
             LinkConfig::Zenoh(zenoh) => {
                 let keys = Keys::new(run)?;
                 let session = crowdnav_transport::open(zenoh).await?;
                 let listener = WeightsListener::new(&session, &keys, check, key.clone()).await?;
                 let publisher = crowdnav_transport::rollout_publisher(&session, &keys, actor_id).await?;
                 let control = crowdnav_transport::control_subscriber(&session, &keys, key).await?;
-                Link::Zenoh { session, keys, listener, publisher, control }
+                Way::Zenoh { session, keys, listener, publisher, control }
             }
             LinkConfig::Grpc { url, opts } => {
                 // Both clients retry forever: a learner that goes away may come back resumed.
                 let (latest, follower) = crowdnav_rpc::follow_weights(url, opts.clone(), Backoff::default(), key);
                 let sink = RolloutSink::new(url, opts.clone(), actor_id, Backoff::default());
-                Link::Grpc { url: url.clone(), sink, latest, follower }
+                Way::Grpc { url: url.clone(), sink, latest, follower }
             }
-        })
+        }))
     }
 
     /// The newest weights received so far, kept current in the background.
-    pub(crate) fn latest(&self) -> LatestWeights {
-        match self {
-            Link::Zenoh { listener, .. } => listener.latest(),
-            Link::Grpc { latest, .. } => latest.clone(),
+    pub fn latest(&self) -> LatestWeights {
+        match &self.0 {
+            Way::Zenoh { listener, .. } => listener.latest(),
+            Way::Grpc { latest, .. } => latest.clone(),
         }
     }
 
     /// Waits up to `deadline` for the learner's first weights; returns their version.
-    pub(crate) async fn first_weights(&mut self, deadline: Duration) -> anyhow::Result<u64> {
-        match self {
-            Link::Zenoh { session, keys, listener, .. } => listener.fetch_latest(session, keys, deadline).await,
-            Link::Grpc { url, latest, follower, .. } => {
+    pub async fn first_weights(&mut self, deadline: Duration) -> anyhow::Result<u64> {
+        match &mut self.0 {
+            Way::Zenoh { session, keys, listener, .. } => listener.fetch_latest(session, keys, deadline).await,
+            Way::Grpc { url, latest, follower, .. } => {
                 let got = tokio::time::timeout(deadline, latest.wait_for(Option::is_some)).await;
                 match got {
                     Ok(Ok(w)) => Ok(w.as_ref().expect("waited for Some").version),
@@ -92,10 +88,10 @@ impl Link {
     }
 
     /// Sends one encoded chunk; returns once the transport has it (gRPC: the learner acked it).
-    pub(crate) async fn send(&mut self, chunk: &Bytes) -> anyhow::Result<()> {
-        match self {
-            Link::Zenoh { publisher, .. } => publisher.put(chunk.clone()).await.map_err(|e| anyhow::anyhow!("publish rollout: {e}")),
-            Link::Grpc { sink, .. } => Ok(sink.send(chunk.clone()).await?),
+    pub async fn send(&mut self, chunk: &Bytes) -> anyhow::Result<()> {
+        match &mut self.0 {
+            Way::Zenoh { publisher, .. } => publisher.put(chunk.clone()).await.map_err(|e| anyhow::anyhow!("publish rollout: {e}")),
+            Way::Grpc { sink, .. } => Ok(sink.send(chunk.clone()).await?),
         }
     }
 
@@ -103,27 +99,27 @@ impl Link {
     /// broadcast was missed while the link was down (a failed query is only logged: the next one
     /// may work); the gRPC follower resubscribes by itself, so here it is only checked for having
     /// given up (a refused token), which is an error.
-    pub(crate) async fn refresh_weights(&mut self) -> anyhow::Result<()> {
-        match self {
-            Link::Zenoh { session, keys, listener, .. } => {
+    pub async fn refresh_weights(&mut self) -> anyhow::Result<()> {
+        match &mut self.0 {
+            Way::Zenoh { session, keys, listener, .. } => {
                 if let Err(e) = listener.query_latest(session, keys).await {
                     tracing::debug!("weights/latest: {e}");
                 }
                 Ok(())
             }
-            Link::Grpc { url, follower, .. } if follower.is_finished() => {
+            Way::Grpc { url, follower, .. } if follower.is_finished() => {
                 Err(follower.await?.err().unwrap_or_else(|| anyhow::anyhow!("the weights stream from {url} ended")))
             }
-            Link::Grpc { .. } => Ok(()),
+            Way::Grpc { .. } => Ok(()),
         }
     }
 
     /// The flag the learner's stop message sets. Over gRPC there is none: the actor runs until it
     /// is stopped, waiting for a learner that went away to come back (a resumed run).
-    pub(crate) fn learner_stop(&self) -> Arc<AtomicBool> {
-        match self {
-            Link::Zenoh { control, .. } => control.flag(),
-            Link::Grpc { .. } => Arc::new(AtomicBool::new(false)),
+    pub fn learner_stop(&self) -> Arc<AtomicBool> {
+        match &self.0 {
+            Way::Zenoh { control, .. } => control.flag(),
+            Way::Grpc { .. } => Arc::new(AtomicBool::new(false)),
         }
     }
 }

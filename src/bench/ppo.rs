@@ -7,63 +7,9 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
-use crowdnav_env::ROBOT_WIDTH;
-use crowdnav_policy::{ObsBatch, PolicyConfig, PolicyNet, log_prob_slice};
-use crowdnav_replay::Rollout;
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use crowdnav_learner::{Ppo, PpoConfig, recorded_chunk};
+use crowdnav_policy::PolicyConfig;
 use serde::Serialize;
-
-use crate::ppo::{Ppo, PpoConfig};
-
-/// A chunk of `envs` envs and `PpoConfig::default().steps` steps that `model` really collected
-/// on random observations (1 to `slots` visible pedestrians), with two episode ends, a time-out
-/// and the bootstrap observation: what an actor sends, without an env.
-pub fn recorded_chunk(model: &PolicyNet, pc: &PolicyConfig, version: u64, seed: u64, envs: usize, slots: usize) -> Rollout {
-    let (t_len, b, d) = (PpoConfig::default().steps, envs, pc.spatial_width);
-    let dev = Device::flex();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let log_std = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
-    let mut r = Rollout {
-        actor_id: "test".into(),
-        incarnation: 1,
-        sequence: seed,
-        policy_version: version,
-        steps: t_len,
-        envs: b,
-        slots,
-        hidden: vec![0.0; b * pc.hidden],
-        ..Default::default()
-    };
-    let mut h = r.hidden.clone();
-    let mut m = vec![1.0f32; b];
-    for t in 0..=t_len {
-        let robot: Vec<f32> = (0..b * ROBOT_WIDTH).map(|_| rng.random_range(-3.0..3.0)).collect();
-        let spatial: Vec<f32> = (0..b * slots * d).map(|_| rng.random_range(-3.0..3.0)).collect();
-        let visible: Vec<f32> = (0..b).map(|_| rng.random_range(1..=slots) as f32).collect();
-        let obs = ObsBatch::new(robot.clone(), spatial.clone(), visible.iter().map(|&n| n as usize).collect(), slots, d);
-        let out = model.act(&obs, &h, &m, &dev);
-        r.masks.extend_from_slice(&m);
-        if t == t_len {
-            r.next_values = out.value;
-            r.bootstrap = Some(crowdnav_replay::BootstrapObs { robot, spatial, visible });
-            break;
-        }
-        let a = crowdnav_policy::sample(&out.mean, &log_std, &mut rng);
-        r.log_probs.extend(log_prob_slice(&a, &out.mean, &log_std));
-        r.actions.extend_from_slice(&a);
-        r.values.extend_from_slice(&out.value);
-        r.robot.extend(robot);
-        r.spatial.extend(spatial);
-        r.visible.extend(visible);
-        r.rewards.extend((0..b).map(|_| rng.random_range(-1.0f32..1.0)));
-        let ends = t == 11 || t == 23;
-        r.timeouts.extend((0..b).map(|e| if ends && e == 1 { 1.0 } else { 0.0 }));
-        m = (0..b).map(|e| if ends && e != 2 { 0.0 } else { 1.0 }).collect();
-        h = out.hidden;
-    }
-    r
-}
 
 /// What to time.
 #[derive(Debug, Clone)]
@@ -96,11 +42,11 @@ pub struct PpoReport {
     pub fraction_of_matmul_rate: f64,
 }
 
-pub fn run(b: &PpoBench) -> anyhow::Result<PpoReport> {
+pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
     let dev = Device::flex().autodiff();
     let mut ppo = Ppo::new(b.ppo.clone(), b.network.clone(), 7, dev);
     let actor_view = ppo.model.valid();
-    let batch: Vec<Rollout> = (0..b.chunks).map(|i| recorded_chunk(&actor_view, &b.network, 0, i as u64, b.envs, b.slots)).collect();
+    let batch: Vec<_> = (0..b.chunks).map(|i| recorded_chunk(&actor_view, &b.network, 0, i as u64, b.envs, b.slots)).collect();
     let samples: usize = batch.iter().map(|r| r.steps * r.envs).sum();
     let visible: Vec<usize> = batch.iter().flat_map(|r| r.visible.iter().map(|&v| v as usize)).collect();
     // Per step the network runs on B envs at once; FLOPs scale with the visible rows.
@@ -168,7 +114,7 @@ mod tests {
             slots: 3,
             updates: 1,
         };
-        let r = run(&b).unwrap();
+        let r = measure(&b).unwrap();
         assert_eq!((r.samples_per_update, r.update_s.len()), (60, 1));
         assert!(r.update_s_median > 0.0 && r.gflop_per_update > 0.0 && r.matmul_gflops > 0.0, "{r:?}");
     }

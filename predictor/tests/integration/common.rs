@@ -1,5 +1,4 @@
 //! Locating the shared dataset, weights and golden files.
-#![allow(dead_code)]
 
 use std::sync::{Arc, OnceLock};
 

@@ -2,11 +2,9 @@
 //! uncached forecasts, bit for bit, batched across envs), the AV in the vehicle grid, and the
 //! 14/42-wide observations.
 
-mod common;
-
 use std::sync::{Arc, Mutex};
 
-use common::*;
+use crate::common::*;
 use crowdnav_env::prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor};
 use crowdnav_env::{EnvConfig, GoalSeek, Planner, PredictionMode, Split, VecEnv};
 use crowdnav_predictor::env_predictor::{request_group, request_group_without_av};

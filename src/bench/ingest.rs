@@ -124,7 +124,7 @@ fn port_of(c: &ZenohConfig) -> u16 {
     c.listen[0].rsplit(':').next().and_then(|p| p.parse().ok()).expect("a tcp/127.0.0.1:PORT endpoint")
 }
 
-pub fn run(b: &IngestBench) -> anyhow::Result<IngestReport> {
+pub fn measure(b: &IngestBench) -> anyhow::Result<IngestReport> {
     anyhow::ensure!(
         b.actors >= 1 && b.envs >= 1 && b.steps >= 1 && (1..=60).contains(&b.slots) && b.weight_rounds >= 1,
         "bench ingest: actors, envs, steps and weight rounds must be at least 1, slots in 1..=60"

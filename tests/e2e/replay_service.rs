@@ -1,10 +1,8 @@
 //! `crowdnav replay` between the actors and the learner: real processes over zenoh on loopback.
 
-mod common;
-
 use std::time::Duration;
 
-use common::{Proc, config, free_port, metrics, temp_dir, wait_until};
+use crate::common::{Proc, config, free_port, metrics, temp_dir, wait_until};
 
 #[test]
 fn a_standalone_replay_service_admits_and_forwards_the_actors_chunks() {
