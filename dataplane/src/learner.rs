@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use crowdnav_proto::{ChunkKey, Seal};
+use crowdnav_proto::{ChunkKey, Integrity, Seal};
 use crowdnav_rpc::{RolloutReceiver, ServerConfig, ServerHandle, Services, WeightsHub};
 use crowdnav_transport::zenoh::{self, handlers::FifoChannelHandler, pubsub::Subscriber, sample::Sample};
 use crowdnav_transport::{Keys, WeightsBroadcaster, ZenohConfig};
@@ -29,9 +29,9 @@ pub struct LearnerLinkConfig {
     pub rollouts_from: RolloutsFrom,
     /// Chunks buffered per transport before actors are pushed back.
     pub ingest_capacity: usize,
-    /// How weights (and the stop message) are sealed.
-    pub seal: Seal,
-    /// The run's shared key, which the stop message is sealed with.
+    /// The digest weights are published with (`[run] integrity`).
+    pub integrity: Integrity,
+    /// The run's shared key: weights and the stop message carry its MAC when set.
     pub chunk_key: Option<ChunkKey>,
     /// Also serve gRPC: the server's settings and the control services (checkpoints, status) it
     /// carries beside the rollout and weights services this link adds.
@@ -58,9 +58,10 @@ impl LearnerLink {
     pub fn open(c: LearnerLinkConfig) -> anyhow::Result<LearnerLink> {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
         let keys = Keys::new(&c.run)?;
+        let seal = Seal::of(c.integrity, c.chunk_key.as_ref());
         let (session, broadcaster, zenoh_rollouts) = rt.block_on(async {
             let session = crowdnav_transport::open(&c.zenoh).await?;
-            let b = WeightsBroadcaster::new(&session, &keys, c.seal.clone(), c.zenoh.shared_memory_in_use()).await?;
+            let b = WeightsBroadcaster::new(&session, &keys, seal.clone(), c.zenoh.shared_memory_in_use()).await?;
             let from = match c.rollouts_from {
                 RolloutsFrom::Actors => keys.all_rollouts(),
                 RolloutsFrom::Replay => keys.all_admitted(),
@@ -71,7 +72,7 @@ impl LearnerLink {
         let (server, grpc_rollouts, hub) = match c.grpc {
             Some((config, mut services)) => {
                 let (tx, rx) = crowdnav_rpc::rollout_channel(c.ingest_capacity);
-                let hub = WeightsHub::new(c.seal);
+                let hub = WeightsHub::new(seal);
                 (services.rollouts, services.weights) = (Some(tx), Some(hub.clone()));
                 let server = rt.block_on(crowdnav_rpc::spawn(services, config)).context("config field `learner.grpc_listen`")?;
                 tracing::info!("learner gRPC server at {} (actors: `[actor] transport = \"grpc\"`, learner_url = \"{}\")", server.url(), server.url());

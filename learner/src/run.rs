@@ -19,7 +19,7 @@ pub use crowdnav_dataplane::RolloutsFrom;
 use crowdnav_dataplane::{LearnerLink, LearnerLinkConfig};
 use crowdnav_env::EnvConfig;
 use crowdnav_policy::{PolicyConfig, PolicySpec};
-use crowdnav_proto::{EpisodeStats, Seal};
+use crowdnav_proto::EpisodeStats;
 use crowdnav_replay::{AdmissionConfig, ReplayStore, Rollout};
 use crowdnav_rpc::{ServerConfig, ServerTls, Services, StatusSnapshot};
 use crowdnav_transport::ZenohConfig;
@@ -292,7 +292,7 @@ impl Learner {
             zenoh: r.zenoh.clone(),
             rollouts_from: r.settings.rollouts_from,
             ingest_capacity: r.settings.ingest_capacity,
-            seal: Seal::of(r.integrity, r.chunk_key.as_ref()),
+            integrity: r.integrity,
             chunk_key: r.chunk_key.clone(),
             grpc,
         })?;
