@@ -19,7 +19,7 @@ use crowdnav_replay::{AdmissionConfig, ReplayStats, ReplayStore};
 use crowdnav_transport::{Keys, ZenohConfig};
 
 /// Everything the service needs: the run's name and zenoh settings, and the learner's admission
-/// (`crowdnav_learner::admission`, the run's shapes and limits).
+/// (`crowdnav_learner::run::admission`, the run's shapes and limits).
 pub struct ReplayRun {
     pub run: String,
     pub admission: AdmissionConfig,
