@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 
 import numpy as np
+
+# Rust's `f32::atan2` calls the C library's `atan2f`. numpy's float32 arctan2 may take a SIMD
+# path (AVX-512 machines) that differs in the last bit, so the bit-exact twin calls libm too.
+_libm = ctypes.CDLL(ctypes.util.find_library("m"))
+_libm.atan2f.restype = ctypes.c_float
+_libm.atan2f.argtypes = [ctypes.c_float, ctypes.c_float]
 
 
 def wrap_to_pi(a: float) -> float:
@@ -16,8 +24,8 @@ def wrap_to_pi(a: float) -> float:
 def goal_seek(obs: dict, fraction: float = 0.8, max_heading_change: float = 0.1) -> np.ndarray:
     """The Rust `GoalSeek` planner, operation for operation (float32 bearing, float64 turn)."""
     px, py, _, gx, gy, _, theta = (np.float32(v) for v in obs["robot_node"])
-    bearing = np.arctan2(np.float32(gy - py), np.float32(gx - px), dtype=np.float32)
-    turn = wrap_to_pi(float(bearing) - float(theta)) / max_heading_change
+    bearing = _libm.atan2f(float(gy - py), float(gx - px))
+    turn = wrap_to_pi(bearing - float(theta)) / max_heading_change
     return np.array([fraction, min(max(turn, -1.0), 1.0)], dtype=np.float32)
 
 
