@@ -93,6 +93,18 @@ pub enum MdNormaliser {
     AkhtyamovCode,
 }
 
+/// Which covariance the MD constraint reads at stage k (spec open question 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MdCovariance {
+    /// The predictor's k-th output as is: the covariance of one 0.5 s displacement (the authors'
+    /// DRL code). Its σ of 0.1–0.3 m gives clearances under the 1.3 m contact distance.
+    #[default]
+    PerStep,
+    /// Ours: Σ_1 + … + Σ_k, the covariance of the predicted position itself (independent steps).
+    Accumulated,
+}
+
 /// Normaliser D of the goal term ρ = ‖p − g‖/D (spec §5, open question 6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -169,6 +181,7 @@ pub struct MpcConfig {
     pub profile: Profile,
     pub dynamics: Dynamics,
     pub md_normaliser: MdNormaliser,
+    pub md_covariance: MdCovariance,
     pub goal_normaliser: GoalNormaliser,
     /// Lower speed bound, m/s (0 as the reference code; −v_pref allows reverse like the policy).
     pub v_min: f64,
@@ -191,6 +204,7 @@ impl Default for MpcConfig {
             profile: Profile::Robust,
             dynamics: Dynamics::ExactArc,
             md_normaliser: MdNormaliser::Det2PiSigma,
+            md_covariance: MdCovariance::PerStep,
             goal_normaliser: GoalNormaliser::Current,
             v_min: 0.0,
             md_delta: 0.1,

@@ -10,7 +10,7 @@ pub mod problem;
 pub mod solve;
 
 pub use bench::{BenchReport, bench, report};
-pub use config::{CostWeights, Dynamics, GoalNormaliser, MdNormaliser, MpcConfig, MpcVariant, Profile, SoftWeights, SolverConfig};
+pub use config::{CostWeights, Dynamics, GoalNormaliser, MdCovariance, MdNormaliser, MpcConfig, MpcVariant, Profile, SoftWeights, SolverConfig};
 pub use planner::{EpisodeSolves, MpcHandle, MpcPlanner, MpcShared, StepStats, planner};
 pub use problem::{Limits, PedestrianPrediction, Problem, Scene};
 pub use solve::{Solution, solve};

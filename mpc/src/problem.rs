@@ -3,7 +3,7 @@
 
 use crowdnav_env::HORIZON as K;
 
-use crate::config::{CostWeights, Dynamics, MdNormaliser, MpcConfig, MpcVariant, Profile};
+use crate::config::{CostWeights, Dynamics, MdCovariance, MdNormaliser, MpcConfig, MpcVariant, Profile};
 
 /// Control variables: v_0…v_{K−1} (m/s), then ω_0…ω_{K−1} (rad/s). Slacks (AEDC) follow.
 pub const N_CTRL: usize = 2 * K;
@@ -187,6 +187,14 @@ pub fn md_threshold(cov: [f64; 4], delta: f64, r_safe: f64, normaliser: MdNormal
     Some(-2.0 * (n * delta / sphere).ln())
 }
 
+/// The covariance the MD constraint reads at forecast stage k ≥ 1.
+fn stage_covariance(ped: &PedestrianPrediction, k: usize, which: MdCovariance) -> [f64; 4] {
+    match which {
+        MdCovariance::PerStep => ped.cov[k - 1],
+        MdCovariance::Accumulated => ped.cov[..k].iter().fold([0.0; 4], |s, c| std::array::from_fn(|i| s[i] + c[i])),
+    }
+}
+
 impl Problem {
     /// Builds the NLP of `variant` for `scene` (spec §5, §6), with the pre-filter if enabled.
     pub fn build(variant: MpcVariant, cfg: &MpcConfig, lim: &Limits, scene: &Scene) -> Problem {
@@ -214,7 +222,7 @@ impl Problem {
                 let (mu, cov) = if k == 0 {
                     (ped.current, [1.0, 0.0, 0.0, 1.0])
                 } else if ped.available[k - 1] {
-                    (ped.mean[k - 1], ped.cov[k - 1])
+                    (ped.mean[k - 1], stage_covariance(ped, k, cfg.md_covariance))
                 } else {
                     continue;
                 };
@@ -577,6 +585,29 @@ mod tests {
         assert_eq!(p.m(), 0);
         let p = Problem::build(MpcVariant::MdHard, &cfg, &Limits::default(), &scene(vec![fixed(3.0, 0.0, 1.0)]));
         assert_eq!(p.m(), K);
+    }
+
+    #[test]
+    fn accumulated_covariance_reads_the_sum_of_the_steps_so_far() {
+        let lim = Limits::default();
+        let tau_of = |md_covariance| {
+            let cfg = MpcConfig { md_covariance, prefilter: false, ..MpcConfig::default() };
+            let p = Problem::build(MpcVariant::MdHard, &cfg, &lim, &scene(vec![fixed(3.0, 0.0, 0.2)]));
+            p.constraints.iter().map(|c| (c.stage, c.kind)).collect::<Vec<_>>()
+        };
+        let (per_step, accumulated) = (tau_of(MdCovariance::PerStep), tau_of(MdCovariance::Accumulated));
+        for ((k, a), (k2, b)) in per_step.into_iter().zip(accumulated) {
+            assert_eq!(k, k2);
+            let s2 = 0.04 * k as f64;
+            let want = md_threshold([s2, 0.0, 0.0, s2], 0.1, lim.r_safe, MdNormaliser::Det2PiSigma).unwrap();
+            match (a, b) {
+                (ConstraintKind::Mahalanobis { tau: t1, .. }, ConstraintKind::Mahalanobis { tau: t2, inv, .. }) => {
+                    assert!((t1 - md_threshold([0.04, 0.0, 0.0, 0.04], 0.1, lim.r_safe, MdNormaliser::Det2PiSigma).unwrap()).abs() < 1e-12);
+                    assert!((t2 - want).abs() < 1e-12 && (inv[0] - 1.0 / s2).abs() < 1e-9, "stage {k}: τ {t2} vs {want}");
+                }
+                other => panic!("{other:?}"),
+            }
+        }
     }
 
     #[test]
