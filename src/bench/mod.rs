@@ -192,10 +192,12 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
                         format!("{:?}", r.matmul_shape),
                         format!("{:.1}", r.matmul_gflops),
                         format!("{:.0} %", 100.0 * r.fraction_of_matmul_rate),
+                        format!("{:.6e}", r.first_update.value_loss),
                     ]
                 })
                 .collect();
-            print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul"], &rows);
+            print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul", "1st value loss"], &rows);
+            println!("burn features: {}", if reports[0].burn_features.is_empty() { "none".to_string() } else { reports[0].burn_features.join(", ") });
         }
     }
     Ok(())

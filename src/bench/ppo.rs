@@ -40,6 +40,18 @@ pub struct PpoReport {
     pub matmul_shape: [usize; 3],
     pub matmul_gflops: f64,
     pub fraction_of_matmul_rate: f64,
+    /// The optional burn features this binary was built with (`simd`, `rayon`).
+    pub burn_features: Vec<&'static str>,
+    /// The untimed first update's losses: the batch and the seed are fixed, so two builds that
+    /// print different values here differ in numerics (a reduction order), not only in speed.
+    pub first_update: FirstUpdate,
+}
+
+#[derive(Debug, Serialize)]
+pub struct FirstUpdate {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub grad_norm: f64,
 }
 
 pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
@@ -52,13 +64,12 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
     // Per step the network runs on B envs at once; FLOPs scale with the visible rows.
     let forward: u64 = visible.chunks(b.envs).map(|step| b.network.flops_per_step(step)).sum();
     let flop = 3.0 * b.ppo.epochs as f64 * forward as f64;
+    let first = ppo.update(&batch, 0);
     let mut times = Vec::with_capacity(b.updates);
-    for j in 0..=b.updates {
+    for _ in 0..b.updates {
         let t0 = Instant::now();
         let _ = ppo.update(&batch, 0);
-        if j > 0 {
-            times.push(t0.elapsed().as_secs_f64());
-        }
+        times.push(t0.elapsed().as_secs_f64());
     }
     let mut sorted = times.clone();
     sorted.sort_by(f64::total_cmp);
@@ -78,6 +89,8 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         matmul_shape: [rows, width, width],
         matmul_gflops: rate,
         fraction_of_matmul_rate: achieved / rate,
+        burn_features: [("simd", cfg!(feature = "simd")), ("rayon", cfg!(feature = "rayon"))].into_iter().filter_map(|(f, on)| on.then_some(f)).collect(),
+        first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
 }
 
@@ -117,5 +130,6 @@ mod tests {
         let r = measure(&b).unwrap();
         assert_eq!((r.samples_per_update, r.update_s.len()), (60, 1));
         assert!(r.update_s_median > 0.0 && r.gflop_per_update > 0.0 && r.matmul_gflops > 0.0, "{r:?}");
+        assert!(r.first_update.value_loss.is_finite() && r.first_update.grad_norm > 0.0, "{r:?}");
     }
 }
