@@ -596,6 +596,7 @@ mod tests {
             p.constraints.iter().map(|c| (c.stage, c.kind)).collect::<Vec<_>>()
         };
         let (per_step, accumulated) = (tau_of(MdCovariance::PerStep), tau_of(MdCovariance::Accumulated));
+        assert_eq!((per_step.len(), accumulated.len()), (K, K));
         for ((k, a), (k2, b)) in per_step.into_iter().zip(accumulated) {
             assert_eq!(k, k2);
             let s2 = 0.04 * k as f64;
