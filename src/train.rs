@@ -292,6 +292,7 @@ fn learner_run(cfg: &Config, toml_text: String, launch: Launch) -> anyhow::Resul
 
 pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     let (mut cfg, text) = load(&args.config)?;
+    size_kernel_pool(cfg.learner.threads, "learner.threads");
     resolve_predictor(&mut cfg.env, &cfg.run)?;
     if let Some(l) = args.listen {
         cfg.zenoh.listen = vec![l];
@@ -341,6 +342,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
 
 pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let (mut cfg, _) = load(&args.config)?;
+    size_kernel_pool(cfg.actor.threads.max(1), "actor.threads");
     if !args.connect.is_empty() {
         cfg.zenoh.connect = args.connect.clone();
         cfg.zenoh.listen.clear();
@@ -378,7 +380,15 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     })
 }
 
-/// Kills a child that does not exit by itself within `grace`.
+/// Sizes this process's rayon pool, where burn's kernels run (0: one thread per core). Called
+/// before anything runs a kernel: rayon fixes its global pool on first use.
+fn size_kernel_pool(threads: usize, field: &str) {
+    match rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("kernel-{i}")).build_global() {
+        Ok(()) => tracing::debug!("burn kernels on {} threads (`{field}` = {threads})", rayon::current_num_threads()),
+        Err(e) => tracing::warn!("config field `{field}` = {threads} not applied: {e}"),
+    }
+}
+
 /// An actor process of `crowdnav train` and its restarts.
 struct Supervised {
     /// None once it has exited for good (cleanly, or out of restarts).
@@ -417,6 +427,7 @@ impl Supervised {
     }
 }
 
+/// Kills a child that does not exit by itself within `grace`.
 fn reap(mut child: Child, name: &str, grace: Duration) {
     let t0 = Instant::now();
     loop {
@@ -440,6 +451,7 @@ fn reap(mut child: Child, name: &str, grace: Duration) {
 
 pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let (mut cfg, _) = load(&args.config)?;
+    size_kernel_pool(cfg.learner.threads, "learner.threads");
     if let Some(n) = args.actors {
         cfg.run.actors = n;
     }

@@ -37,7 +37,8 @@ pub enum Transport {
 pub struct ActorSettings {
     /// Environments per actor process.
     pub envs: usize,
-    /// Threads stepping them.
+    /// Threads stepping them, and of the process's burn kernels (policy and predictor: its rayon
+    /// pool). 1 by default: two actors on two cores would otherwise each spread over both.
     pub threads: usize,
     /// How long to wait for the learner's first weights, s.
     pub connect_timeout_s: f64,

@@ -767,6 +767,26 @@ mod tests {
     }
 
     #[test]
+    fn the_kernel_pool_size_does_not_change_an_update() {
+        // `paper` widths, so that burn splits the matmuls ([≥ 480, 512] × [512, 512] is above
+        // its parallel threshold) and the per-row loops across the pool's threads.
+        let pc = PolicyConfig::paper(14);
+        let cfg = PpoConfig { epochs: 1, ..PpoConfig::default() };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut ppo = Ppo::new(cfg.clone(), pc.clone(), 11, Device::flex().autodiff());
+                let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 4, 4)).collect();
+                let s = ppo.update(&batch, 0);
+                ((s.policy_loss, s.value_loss, s.grad_norm), outputs(&ppo, &batch[0]))
+            })
+        };
+        let (one, two) = (run(1), run(2));
+        assert_eq!(one.0, two.0);
+        assert_eq!(one.1, two.1);
+    }
+
+    #[test]
     fn the_arrival_order_of_two_actors_chunks_does_not_change_the_update() {
         let pc = PolicyConfig::fast(14);
         let dev = Device::flex().autodiff();

@@ -58,6 +58,9 @@ pub struct LearnerSettings {
     /// Say once, naming the silent actors, when no full batch has come for this many seconds
     /// (a dead actor stalls a sync-mode run).
     pub stall_warn_s: f64,
+    /// Threads of the learner process's burn kernels (its rayon pool), 0: one per core. In sync
+    /// mode the actors wait while the update runs, so the update may take every core.
+    pub threads: usize,
 }
 
 impl Default for LearnerSettings {
@@ -73,6 +76,7 @@ impl Default for LearnerSettings {
             grpc_tls_key: None,
             rollouts_from: RolloutsFrom::Actors,
             stall_warn_s: 60.0,
+            threads: 0,
         }
     }
 }

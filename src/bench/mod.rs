@@ -52,6 +52,10 @@ pub struct PpoArgs {
     /// TOML config whose [ppo] section is used (epochs, minibatches, ...) [default: the defaults].
     #[arg(long, value_name = "FILE")]
     config: Option<std::path::PathBuf>,
+    /// Threads of burn's kernels (the update's rayon pool), as `[learner] threads`; 0: one per
+    /// core. Compare 1 with 0 to see what the second core gives.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -165,17 +169,12 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.slots >= 1 && a.updates >= 1, "--slots and --updates must be at least 1");
     let ppo = Config::load(a.config.as_deref())?.ppo;
     let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads).build()?;
     let mut reports = Vec::new();
     for n in networks {
-        reports.push(ppo::measure(&ppo::PpoBench {
-            name: n.name().into(),
-            network: n.config(a.width),
-            ppo: ppo.clone(),
-            chunks: 2,
-            envs: 16,
-            slots: a.slots,
-            updates: a.updates,
-        })?);
+        let bench =
+            ppo::PpoBench { name: n.name().into(), network: n.config(a.width), ppo: ppo.clone(), chunks: 2, envs: 16, slots: a.slots, updates: a.updates };
+        reports.push(pool.install(|| ppo::measure(&bench))?);
     }
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&reports)?),
@@ -197,7 +196,8 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
                 })
                 .collect();
             print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul", "1st value loss"], &rows);
-            println!("burn features: {}", if reports[0].burn_features.is_empty() { "none".to_string() } else { reports[0].burn_features.join(", ") });
+            let features = if reports[0].burn_features.is_empty() { "none".to_string() } else { reports[0].burn_features.join(", ") };
+            println!("burn features: {features}; kernel threads: {}", reports[0].kernel_threads);
         }
     }
     Ok(())

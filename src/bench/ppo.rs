@@ -40,8 +40,10 @@ pub struct PpoReport {
     pub matmul_shape: [usize; 3],
     pub matmul_gflops: f64,
     pub fraction_of_matmul_rate: f64,
-    /// The optional burn features this binary was built with (`simd`, `rayon`).
+    /// The optional burn features this binary was built with (`simd`).
     pub burn_features: Vec<&'static str>,
+    /// Threads of the rayon pool the update's kernels ran on (`--threads`).
+    pub kernel_threads: usize,
     /// The untimed first update's losses: the batch and the seed are fixed, so two builds that
     /// print different values here differ in numerics (a reduction order), not only in speed.
     pub first_update: FirstUpdate,
@@ -89,7 +91,8 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         matmul_shape: [rows, width, width],
         matmul_gflops: rate,
         fraction_of_matmul_rate: achieved / rate,
-        burn_features: [("simd", cfg!(feature = "simd")), ("rayon", cfg!(feature = "rayon"))].into_iter().filter_map(|(f, on)| on.then_some(f)).collect(),
+        burn_features: [("simd", cfg!(feature = "simd"))].into_iter().filter_map(|(f, on)| on.then_some(f)).collect(),
+        kernel_threads: rayon::current_num_threads(),
         first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
 }
