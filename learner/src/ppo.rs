@@ -768,8 +768,9 @@ mod tests {
 
     #[test]
     fn the_kernel_pool_size_does_not_change_an_update() {
-        // `paper` widths, so that burn splits the matmuls ([≥ 480, 512] × [512, 512] is above
-        // its parallel threshold) and the per-row loops across the pool's threads.
+        // `paper` widths, so that burn splits the matmuls across the pool's threads: a minibatch
+        // of 120 steps with 1–4 visible pedestrians each gives ≈ 300 rows × 512 × 512
+        // multiply-adds per projection, above burn-flex's parallel threshold of 192³.
         let pc = PolicyConfig::paper(14);
         let cfg = PpoConfig { epochs: 1, ..PpoConfig::default() };
         let run = |threads: usize| {
