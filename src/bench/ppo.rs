@@ -91,7 +91,7 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         matmul_shape: [rows, width, width],
         matmul_gflops: rate,
         fraction_of_matmul_rate: achieved / rate,
-        burn_features: [("simd", cfg!(feature = "simd"))].into_iter().filter_map(|(f, on)| on.then_some(f)).collect(),
+        burn_features: if cfg!(feature = "simd") { vec!["simd"] } else { Vec::new() },
         kernel_threads: rayon::current_num_threads(),
         first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
