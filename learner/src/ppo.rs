@@ -10,7 +10,7 @@
 //! so at zero lag an update is bit-for-bit the sync one.
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use crowdnav_env::ROBOT_WIDTH;
 use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, global_grad_norm_clip, log_prob, log_prob_slice};
@@ -18,6 +18,7 @@ use crowdnav_replay::Rollout;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// PPO constants; defaults are the authors' (spec §0, §8).
@@ -61,6 +62,12 @@ pub struct PpoConfig {
     /// with a shared trunk and `max_grad_norm` 0.5 the value loss owns the clipped gradient; a
     /// scale of 0.1 gives the policy term its share back. `value_clip` is in scaled units.
     pub reward_scale: f32,
+    /// Ours (1 = the authors' single pass): each minibatch is split into this many groups of
+    /// whole sequences whose forward and backward passes run in parallel on the learner's kernel
+    /// pool, and the groups' gradients, each weighted by its share of the rows, are summed. The
+    /// same gradient up to rounding (the sum's order), and the same for any pool size; it lets
+    /// both cores work on the `fast` network's small matrices, which burn-flex keeps on one.
+    pub shards: usize,
 }
 
 /// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
@@ -100,6 +107,7 @@ impl Default for PpoConfig {
             pg_advantage: PgAdvantage::Gae,
             log_std_init: 0.0,
             reward_scale: 1.0,
+            shards: 1,
         }
     }
 }
@@ -107,8 +115,8 @@ impl Default for PpoConfig {
 impl PpoConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         let bad = |f: &str, m: String| anyhow::bail!("config field `ppo.{f}`: {m}");
-        if self.steps == 0 || self.epochs == 0 || self.minibatches == 0 {
-            return bad("steps/epochs/minibatches", "must all be at least 1".into());
+        if self.steps == 0 || self.epochs == 0 || self.minibatches == 0 || self.shards == 0 {
+            return bad("steps/epochs/minibatches/shards", "must all be at least 1".into());
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad("lr", format!("{}, must be a positive number", self.lr));
@@ -452,77 +460,119 @@ impl Ppo {
     }
 
     /// One gradient step on G whole sequences: re-run the network over T steps from the stored
-    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8). None, and no step,
-    /// when the loss or the gradient norm is not finite: finite but extreme inputs (a reward of
-    /// 3e38 passes every finiteness check) must not turn the weights into NaN.
+    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8), its gradient summed
+    /// over `shards` groups of sequences. None, and no step, when the loss or the gradient norm
+    /// is not finite: finite but extreme inputs (a reward of 3e38 passes every finiteness check)
+    /// must not turn the weights into NaN.
     fn minibatch_step(&mut self, group: &[&Sequence], lr: f64) -> Option<UpdateStats> {
-        let cfg = &self.cfg;
-        let (t_len, g) = (cfg.steps, group.len());
-        let d = self.policy_cfg.spatial_width;
-        let hidden = self.policy_cfg.hidden;
-        let slots = group.iter().map(|s| s.r.slots).max().unwrap_or(1);
-        // Time-major rows t·G + g, as the network expects.
-        let rows = t_len * g;
-        let (mut robot, mut spatial, mut detected) = (Vec::with_capacity(rows * ROBOT_WIDTH), Vec::with_capacity(rows * slots * d), Vec::with_capacity(rows));
-        let (mut masks, mut actions, mut old_logp, mut old_v, mut ret, mut adv) =
-            (vec![0.0; rows], vec![0.0; rows * 2], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows]);
-        let mut weights = group.iter().any(|s| s.weights.is_some()).then(|| vec![1.0f32; rows]);
-        for t in 0..t_len {
-            for (k, s) in group.iter().enumerate() {
-                let (r, e) = (s.r, s.env);
-                let at = t * r.envs + e;
-                let row = t * g + k;
-                robot.extend_from_slice(&r.robot[at * ROBOT_WIDTH..(at + 1) * ROBOT_WIDTH]);
-                let base = at * r.slots * d;
-                spatial.extend_from_slice(&r.spatial[base..base + r.slots * d]);
-                spatial.resize(spatial.len() + (slots - r.slots) * d, PAD);
-                detected.push(r.visible[at] as usize);
-                masks[row] = r.masks[at];
-                actions[2 * row..2 * row + 2].copy_from_slice(&r.actions[2 * at..2 * at + 2]);
-                old_logp[row] = s.old_logp[t];
-                old_v[row] = s.old_v[t];
-                ret[row] = s.returns[t];
-                adv[row] = s.adv[t];
-                if let (Some(w), Some(sw)) = (weights.as_mut(), &s.weights) {
-                    w[row] = sw[t];
-                }
-            }
+        let rows = self.cfg.steps * group.len();
+        let shards = self.cfg.shards.clamp(1, group.len().max(1));
+        let (cfg, policy_cfg, dev) = (&self.cfg, &self.policy_cfg, &self.device);
+        let outcomes: Vec<ShardOutcome> = if shards == 1 {
+            vec![shard_gradients(&self.model, cfg, policy_cfg, dev, group, 1.0)]
+        } else {
+            // Each group gets its own copy of the leaves (`fork`), so the groups build separate
+            // autodiff graphs that backpropagate in parallel; the gradients keep the parameter ids.
+            let parts: Vec<(PolicyNet, &[&Sequence])> = group.chunks(group.len().div_ceil(shards)).map(|g| (self.model.clone().fork(dev), g)).collect();
+            parts.into_par_iter().map(|(model, g)| shard_gradients(&model, cfg, policy_cfg, dev, g, (g.len() * cfg.steps) as f32 / rows as f32)).collect()
+        };
+
+        let mut sum = GradientsAccumulator::<PolicyNet>::new();
+        let mut step = UpdateStats { lr, samples: rows, ..Default::default() };
+        let (mut total, mut ratios, mut old_logp, mut new_logp) = (0.0, Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows));
+        for o in outcomes {
+            sum.accumulate(&self.model, o.grads);
+            total += o.total;
+            step.policy_loss += o.policy_loss;
+            step.value_loss += o.value_loss;
+            step.entropy += o.entropy;
+            ratios.extend(o.ratios);
+            old_logp.extend(o.old_logp);
+            new_logp.extend(o.new_logp);
         }
-        let h0: Vec<f32> = group.iter().flat_map(|s| s.r.hidden[s.env * hidden..(s.env + 1) * hidden].iter().copied()).collect();
-        let dev = &self.device;
-        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [rows]), dev);
-        let obs = ObsBatch::new(robot, spatial, detected, slots, d);
-        let out = self.model.forward_sequence(&obs, Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev), t1(masks));
-        let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, self.model.log_std());
-
-        let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
-        let entropy = crowdnav_policy::entropy(self.model.log_std());
-        let loss = value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef);
-
-        let scalar = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
-        let total = scalar(loss.clone());
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let mut grads = sum.grads();
         let grad_norm = global_grad_norm_clip(&self.model, &mut grads, cfg.max_grad_norm);
         if !(total.is_finite() && grad_norm.is_finite()) {
             return None;
         }
         self.model = self.optim.step(lr, self.model.clone(), grads);
 
-        let ratios = ratio.into_data().try_into_vec::<f32>().expect("f32");
-        let new_logp = logp.into_data().try_into_vec::<f32>().expect("f32");
-        let clip_fraction = ratios.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count() as f64 / rows as f64;
-        let approx_kl = old_logp.iter().zip(&new_logp).map(|(o, n)| (o - n) as f64).sum::<f64>() / rows as f64;
-        Some(UpdateStats {
-            policy_loss: scalar(policy_loss),
-            value_loss: scalar(value_loss),
-            entropy: scalar(entropy),
-            grad_norm: grad_norm as f64,
-            clip_fraction,
-            approx_kl,
-            lr,
-            samples: rows,
-            ..Default::default()
-        })
+        step.grad_norm = grad_norm as f64;
+        step.clip_fraction = ratios.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count() as f64 / rows as f64;
+        step.approx_kl = old_logp.iter().zip(&new_logp).map(|(o, n)| (o - n) as f64).sum::<f64>() / rows as f64;
+        Some(step)
+    }
+}
+
+/// One group's part of a minibatch step: its gradients and loss terms, weighted by its `share`
+/// of the minibatch's rows, and its rows' ratios and log-probabilities for the diagnostics.
+struct ShardOutcome {
+    grads: GradientsParams,
+    total: f64,
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    ratios: Vec<f32>,
+    old_logp: Vec<f32>,
+    new_logp: Vec<f32>,
+}
+
+/// Forward and backward of `share · L` over the sequences of `group` on `model`.
+fn shard_gradients(model: &PolicyNet, cfg: &PpoConfig, policy_cfg: &PolicyConfig, dev: &Device, group: &[&Sequence], share: f32) -> ShardOutcome {
+    let (t_len, g) = (cfg.steps, group.len());
+    let d = policy_cfg.spatial_width;
+    let hidden = policy_cfg.hidden;
+    let slots = group.iter().map(|s| s.r.slots).max().unwrap_or(1);
+    // Time-major rows t·G + g, as the network expects.
+    let rows = t_len * g;
+    let (mut robot, mut spatial, mut detected) = (Vec::with_capacity(rows * ROBOT_WIDTH), Vec::with_capacity(rows * slots * d), Vec::with_capacity(rows));
+    let (mut masks, mut actions, mut old_logp, mut old_v, mut ret, mut adv) =
+        (vec![0.0; rows], vec![0.0; rows * 2], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows], vec![0.0; rows]);
+    let mut weights = group.iter().any(|s| s.weights.is_some()).then(|| vec![1.0f32; rows]);
+    for t in 0..t_len {
+        for (k, s) in group.iter().enumerate() {
+            let (r, e) = (s.r, s.env);
+            let at = t * r.envs + e;
+            let row = t * g + k;
+            robot.extend_from_slice(&r.robot[at * ROBOT_WIDTH..(at + 1) * ROBOT_WIDTH]);
+            let base = at * r.slots * d;
+            spatial.extend_from_slice(&r.spatial[base..base + r.slots * d]);
+            spatial.resize(spatial.len() + (slots - r.slots) * d, PAD);
+            detected.push(r.visible[at] as usize);
+            masks[row] = r.masks[at];
+            actions[2 * row..2 * row + 2].copy_from_slice(&r.actions[2 * at..2 * at + 2]);
+            old_logp[row] = s.old_logp[t];
+            old_v[row] = s.old_v[t];
+            ret[row] = s.returns[t];
+            adv[row] = s.adv[t];
+            if let (Some(w), Some(sw)) = (weights.as_mut(), &s.weights) {
+                w[row] = sw[t];
+            }
+        }
+    }
+    let h0: Vec<f32> = group.iter().flat_map(|s| s.r.hidden[s.env * hidden..(s.env + 1) * hidden].iter().copied()).collect();
+    let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [rows]), dev);
+    let obs = ObsBatch::new(robot, spatial, detected, slots, d);
+    let out = model.forward_sequence(&obs, Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev), t1(masks));
+    let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, model.log_std());
+
+    let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
+    let entropy = crowdnav_policy::entropy(model.log_std());
+    let loss = (value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef)).mul_scalar(share);
+
+    let scalar = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
+    let weighted = |t: Tensor<1>| scalar(t) * share as f64;
+    let total = scalar(loss.clone());
+    let grads = GradientsParams::from_grads(loss.backward(), model);
+    ShardOutcome {
+        grads,
+        total,
+        policy_loss: weighted(policy_loss),
+        value_loss: weighted(value_loss),
+        entropy: weighted(entropy),
+        ratios: ratio.into_data().try_into_vec::<f32>().expect("f32"),
+        old_logp,
+        new_logp: logp.into_data().try_into_vec::<f32>().expect("f32"),
     }
 }
 
@@ -785,6 +835,35 @@ mod tests {
         let (one, two) = (run(1), run(2));
         assert_eq!(one.0, two.0);
         assert_eq!(one.1, two.1);
+    }
+
+    #[test]
+    fn sharded_gradients_are_the_single_pass_gradients_up_to_rounding() {
+        // 2 chunks × 3 envs, 2 minibatches of 3 sequences: 2 shards hold 2 and 1 of them, so the
+        // shares (2/3, 1/3) are unequal and a wrong weighting would show in the gradient norm.
+        let pc = PolicyConfig::fast(14);
+        let run = |shards: usize, threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut ppo = Ppo::new(PpoConfig { epochs: 2, shards, ..PpoConfig::default() }, pc.clone(), 11, Device::flex().autodiff());
+                let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 3, 4)).collect();
+                let s = ppo.update(&batch, 0);
+                let stats = [s.policy_loss, s.value_loss, s.entropy, s.grad_norm, s.clip_fraction, s.approx_kl];
+                (stats, outputs(&ppo, &batch[0]))
+            })
+        };
+        let one = run(1, 2);
+        for shards in [2, 3] {
+            let (a, b) = (run(shards, 1), run(shards, 2));
+            assert_eq!(a, b, "{shards} shards: the pool size changed the update");
+            for (x, y) in one.0.iter().zip(&a.0) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "{shards} shards: {:?} against {:?}", a.0, one.0);
+            }
+            let diff = one.1.iter().zip(&a.1).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(diff < 1e-4, "{shards} shards: the updated networks differ by up to {diff}");
+        }
+        assert_eq!(run(8, 2), run(3, 2), "more shards than sequences: one sequence each");
+        assert!(PpoConfig { shards: 0, ..PpoConfig::default() }.validate().is_err());
     }
 
     #[test]

@@ -56,6 +56,10 @@ pub struct PpoArgs {
     /// core. Compare 1 with 0 to see what the second core gives.
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Groups of sequences per minibatch whose gradients run in parallel, as `[ppo] shards`
+    /// (1: one pass, the authors') [default: the config's].
+    #[arg(long)]
+    shards: Option<usize>,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -167,7 +171,11 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
 fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(crowdnav_env::ObsLayout::of_width(a.width).is_some(), "--width {}: allowed values are 2, 14, 42", a.width);
     anyhow::ensure!(a.slots >= 1 && a.updates >= 1, "--slots and --updates must be at least 1");
-    let ppo = Config::load(a.config.as_deref())?.ppo;
+    let mut ppo = Config::load(a.config.as_deref())?.ppo;
+    if let Some(n) = a.shards {
+        anyhow::ensure!(n >= 1, "--shards {n}: must be at least 1");
+        ppo.shards = n;
+    }
     let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads).build()?;
     let mut reports = Vec::new();
@@ -197,7 +205,7 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
                 .collect();
             print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul", "1st value loss"], &rows);
             let features = if reports[0].burn_features.is_empty() { "none".to_string() } else { reports[0].burn_features.join(", ") };
-            println!("burn features: {features}; kernel threads: {}", reports[0].kernel_threads);
+            println!("burn features: {features}; kernel threads: {}; shards: {}", reports[0].kernel_threads, reports[0].shards);
         }
     }
     Ok(())

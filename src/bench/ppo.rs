@@ -44,6 +44,8 @@ pub struct PpoReport {
     pub burn_features: Vec<&'static str>,
     /// Threads of the rayon pool the update's kernels ran on (`--threads`).
     pub kernel_threads: usize,
+    /// `[ppo] shards`: groups per minibatch whose gradients ran in parallel.
+    pub shards: usize,
     /// The untimed first update's losses: the batch and the seed are fixed, so two builds that
     /// print different values here differ in numerics (a reduction order), not only in speed.
     pub first_update: FirstUpdate,
@@ -93,6 +95,7 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         fraction_of_matmul_rate: achieved / rate,
         burn_features: if cfg!(feature = "simd") { vec!["simd"] } else { Vec::new() },
         kernel_threads: rayon::current_num_threads(),
+        shards: b.ppo.shards,
         first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
 }
