@@ -68,6 +68,11 @@ pub struct PpoConfig {
     /// same gradient up to rounding (the sum's order), and the same for any pool size; it lets
     /// both cores work on the `fast` network's small matrices, which burn-flex keeps on one.
     pub shards: usize,
+    /// Ours (false = the authors' layers one after the other): the minibatch forward multiplies
+    /// each pair of linears with nothing between them as one matrix
+    /// (`PolicyNet::forward_sequence_fused`), the same function up to rounding with 4 of the 7
+    /// `attn_dim²` multiply-adds per pedestrian row gone. The actors act with the separate layers.
+    pub fused_linear_pairs: bool,
 }
 
 /// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
@@ -108,6 +113,7 @@ impl Default for PpoConfig {
             log_std_init: 0.0,
             reward_scale: 1.0,
             shards: 1,
+            fused_linear_pairs: false,
         }
     }
 }
@@ -553,7 +559,8 @@ fn shard_gradients(model: &PolicyNet, cfg: &PpoConfig, policy_cfg: &PolicyConfig
     let h0: Vec<f32> = group.iter().flat_map(|s| s.r.hidden[s.env * hidden..(s.env + 1) * hidden].iter().copied()).collect();
     let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [rows]), dev);
     let obs = ObsBatch::new(robot, spatial, detected, slots, d);
-    let out = model.forward_sequence(&obs, Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev), t1(masks));
+    let h0 = Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev);
+    let out = if cfg.fused_linear_pairs { model.forward_sequence_fused(&obs, h0, t1(masks)) } else { model.forward_sequence(&obs, h0, t1(masks)) };
     let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, model.log_std());
 
     let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
@@ -837,33 +844,49 @@ mod tests {
         assert_eq!(one.1, two.1);
     }
 
+    /// One update of a fresh `fast` network (2 epochs) on 2 chunks × 3 envs, on a pool of
+    /// `threads`: its losses and diagnostics, and the updated network's outputs on chunk 0.
+    fn probe_update(cfg: PpoConfig, threads: usize) -> ([f64; 6], Vec<f32>) {
+        let pc = PolicyConfig::fast(14);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let mut ppo = Ppo::new(PpoConfig { epochs: 2, ..cfg }, pc.clone(), 11, Device::flex().autodiff());
+            let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 3, 4)).collect();
+            let s = ppo.update(&batch, 0);
+            ([s.policy_loss, s.value_loss, s.entropy, s.grad_norm, s.clip_fraction, s.approx_kl], outputs(&ppo, &batch[0]))
+        })
+    }
+
+    /// Two updates that differ by rounding only.
+    fn assert_close(a: &([f64; 6], Vec<f32>), b: &([f64; 6], Vec<f32>), what: &str) {
+        for (x, y) in a.0.iter().zip(&b.0) {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "{what}: {:?} against {:?}", b.0, a.0);
+        }
+        let diff = a.1.iter().zip(&b.1).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "{what}: the updated networks differ by up to {diff}");
+    }
+
     #[test]
     fn sharded_gradients_are_the_single_pass_gradients_up_to_rounding() {
-        // 2 chunks × 3 envs, 2 minibatches of 3 sequences: 2 shards hold 2 and 1 of them, so the
-        // shares (2/3, 1/3) are unequal and a wrong weighting would show in the gradient norm.
-        let pc = PolicyConfig::fast(14);
-        let run = |shards: usize, threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| {
-                let mut ppo = Ppo::new(PpoConfig { epochs: 2, shards, ..PpoConfig::default() }, pc.clone(), 11, Device::flex().autodiff());
-                let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 3, 4)).collect();
-                let s = ppo.update(&batch, 0);
-                let stats = [s.policy_loss, s.value_loss, s.entropy, s.grad_norm, s.clip_fraction, s.approx_kl];
-                (stats, outputs(&ppo, &batch[0]))
-            })
-        };
-        let one = run(1, 2);
+        // 2 minibatches of 3 sequences: 2 shards hold 2 and 1 of them, so the shares (2/3, 1/3)
+        // are unequal and a wrong weighting would show in the gradient norm.
+        let sharded = |shards: usize, threads: usize| probe_update(PpoConfig { shards, ..PpoConfig::default() }, threads);
+        let one = sharded(1, 2);
         for shards in [2, 3] {
-            let (a, b) = (run(shards, 1), run(shards, 2));
-            assert_eq!(a, b, "{shards} shards: the pool size changed the update");
-            for (x, y) in one.0.iter().zip(&a.0) {
-                assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "{shards} shards: {:?} against {:?}", a.0, one.0);
-            }
-            let diff = one.1.iter().zip(&a.1).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-            assert!(diff < 1e-4, "{shards} shards: the updated networks differ by up to {diff}");
+            let a = sharded(shards, 1);
+            assert_eq!(a, sharded(shards, 2), "{shards} shards: the pool size changed the update");
+            assert_close(&one, &a, &format!("{shards} shards"));
         }
-        assert_eq!(run(8, 2), run(3, 2), "more shards than sequences: one sequence each");
+        assert_eq!(sharded(8, 2), sharded(3, 2), "more shards than sequences: one sequence each");
         assert!(PpoConfig { shards: 0, ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn fused_linear_pairs_change_an_update_only_by_rounding() {
+        let fused = |on: bool| probe_update(PpoConfig { fused_linear_pairs: on, ..PpoConfig::default() }, 1);
+        let (separate, joined) = (fused(false), fused(true));
+        assert_ne!(separate, joined, "the option changes nothing");
+        assert_close(&separate, &joined, "fused linear pairs");
     }
 
     #[test]

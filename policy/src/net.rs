@@ -356,6 +356,21 @@ impl Layout {
     }
 }
 
+/// `second(first(x))` as `x·(W₁W₂) + (b₁W₂ + b₂)`: one `[rows, in] × [in, out]` matmul instead
+/// of two, plus the `in·mid·out` product. Gradients reach all four parameters through it.
+fn linear_pair(first: &Linear, second: &Linear, x: Tensor<2>) -> Tensor<2> {
+    let w2 = second.weight.val();
+    let y = x.matmul(first.weight.val().matmul(w2.clone()));
+    let y = match &first.bias {
+        Some(b) => y + b.val().unsqueeze::<2>().matmul(w2),
+        None => y,
+    };
+    match &second.bias {
+        Some(b) => y + b.val().unsqueeze::<2>(),
+        None => y,
+    }
+}
+
 fn tensor2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::<2>::from_data(TensorData::new(v, shape), device)
 }
@@ -370,7 +385,18 @@ impl PolicyNet {
     /// step at a time with `h ← GRU(x_t, h·m_t)` (spec §4.4). Everything but the GRU is batched
     /// over all T·B rows.
     pub fn forward_sequence(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
-        let x = self.graph_features(obs, &h0.device(), false);
+        let x = self.graph_features(obs, &h0.device(), false, false);
+        self.recurrent_heads(x, h0, masks)
+    }
+
+    /// [`forward_sequence`](Self::forward_sequence) with each pair of linears that has nothing
+    /// between them (S3 then the MHA in-projection, ×3; the MHA out-projection then S5) applied
+    /// as one matmul by the product of their weights (`linear_pair`): the same function up
+    /// to rounding, with 4 of the 7 `attn_dim²` multiply-adds per pedestrian row gone. The
+    /// products cost `attn_dim³` per call, so this pays on the learner's minibatches (thousands
+    /// of rows), not on an actor's step (tens).
+    pub fn forward_sequence_fused(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
+        let x = self.graph_features(obs, &h0.device(), false, true);
         self.recurrent_heads(x, h0, masks)
     }
 
@@ -378,7 +404,7 @@ impl PolicyNet {
     /// layers, padded ones masked in the attentions. Reference for tests; same outputs as
     /// [`forward_sequence`](Self::forward_sequence) up to rounding.
     pub fn forward_dense(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
-        let x = self.graph_features(obs, &h0.device(), true);
+        let x = self.graph_features(obs, &h0.device(), true, false);
         self.recurrent_heads(x, h0, masks)
     }
 
@@ -400,7 +426,7 @@ impl PolicyNet {
     }
 
     /// GRU input `[rows, 2·gru_embed]` = cat(ReLU(G1(r)), ReLU(G2(c))) (spec §4.2 items 1–6).
-    fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool) -> Tensor<2> {
+    fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool, fused: bool) -> Tensor<2> {
         let ego;
         let obs = if self.input_frame == InputFrame::Ego {
             ego = ego_frame(obs);
@@ -424,14 +450,14 @@ impl PolicyNet {
                 let f = t.dims()[2];
                 t.reshape([b * s, f])
             };
-            let hum = self.pedestrian_features(x, pad, unpad, &layout);
+            let hum = self.pedestrian_features(x, pad, unpad, &layout, fused);
             let f = hum.dims()[1];
             let keys = pad(self.spatial_edge_layer.forward(hum.clone())); // [B, S, rh]
             let scores = keys.matmul(a.unsqueeze_dim::<3>(2)).reshape([b, s]); // [B, S]
             self.rh_attention(scores, hum.reshape([b, s, f]), &layout)
         } else {
             let x = tensor2(obs.valid_rows(), [layout.nv, d], device);
-            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout);
+            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout, fused);
             let keys = self.spatial_edge_layer.forward(hum.clone()); // [Nv, rh]
             let a_rows = a.select(0, layout.row_env.clone());
             let scores = (keys * a_rows).sum_dim(1); // [Nv, 1]
@@ -442,16 +468,25 @@ impl PolicyNet {
     }
 
     /// Embedding → S3 → MHA → S5 for the rows given (`pad`/`unpad` map rows to and from the
-    /// `[B, S, ·]` attention layout). Returns h_i of the same rows.
-    fn pedestrian_features(&self, x: Tensor<2>, pad: impl Fn(Tensor<2>) -> Tensor<3>, unpad: impl Fn(Tensor<3>) -> Tensor<2>, layout: &Layout) -> Tensor<2> {
+    /// `[B, S, ·]` attention layout; `fused`: see [`forward_sequence_fused`](Self::forward_sequence_fused)).
+    /// Returns h_i of the same rows.
+    fn pedestrian_features(
+        &self,
+        x: Tensor<2>,
+        pad: impl Fn(Tensor<2>) -> Tensor<3>,
+        unpad: impl Fn(Tensor<3>) -> Tensor<2>,
+        layout: &Layout,
+        fused: bool,
+    ) -> Tensor<2> {
+        let pair = |first: &Linear, second: &Linear, x: Tensor<2>| if fused { linear_pair(first, second, x) } else { second.forward(first.forward(x)) };
         let e = relu(self.spatial_embed_2.forward(relu(self.spatial_embed_0.forward(x))));
         let mha = &self.multihead_attn;
-        let q = pad(mha.query.forward(self.q_linear.forward(e.clone())));
-        let k = pad(mha.key.forward(self.k_linear.forward(e.clone())));
-        let v = pad(mha.value.forward(self.v_linear.forward(e)));
+        let q = pad(pair(&self.q_linear, &mha.query, e.clone()));
+        let k = pad(pair(&self.k_linear, &mha.key, e.clone()));
+        let v = pad(pair(&self.v_linear, &mha.value, e));
         let key_bias = layout.key_bias.clone().reshape([layout.b, 1, 1, layout.s]);
         let z = unpad(mha.attend(q, k, v, key_bias));
-        relu(self.spatial_linear.forward(mha.output.forward(z)))
+        relu(pair(&mha.output, &self.spatial_linear, z))
     }
 
     /// α = softmax(score·scale, masked), c = Σ α_i h_i; `scores [B,S]`, `hum [B,S,F]` → `[B,F]`.

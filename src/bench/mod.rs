@@ -60,6 +60,9 @@ pub struct PpoArgs {
     /// (1: one pass, the authors') [default: the config's].
     #[arg(long)]
     shards: Option<usize>,
+    /// Multiply each pair of adjacent linears as one matrix, as `[ppo] fused_linear_pairs = true`.
+    #[arg(long)]
+    fused_linear_pairs: bool,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
 }
@@ -176,6 +179,7 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
         anyhow::ensure!(n >= 1, "--shards {n}: must be at least 1");
         ppo.shards = n;
     }
+    ppo.fused_linear_pairs |= a.fused_linear_pairs;
     let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads).build()?;
     let mut reports = Vec::new();
@@ -205,7 +209,10 @@ fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {
                 .collect();
             print_table(&["network", "samples", "update s", "GFLOP", "GFLOP/s", "matmul shape", "matmul GFLOP/s", "of matmul", "1st value loss"], &rows);
             let features = if reports[0].burn_features.is_empty() { "none".to_string() } else { reports[0].burn_features.join(", ") };
-            println!("burn features: {features}; kernel threads: {}; shards: {}", reports[0].kernel_threads, reports[0].shards);
+            println!(
+                "burn features: {features}; kernel threads: {}; shards: {}; fused linear pairs: {}",
+                reports[0].kernel_threads, reports[0].shards, reports[0].fused_linear_pairs
+            );
         }
     }
     Ok(())

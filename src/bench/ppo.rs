@@ -46,6 +46,8 @@ pub struct PpoReport {
     pub kernel_threads: usize,
     /// `[ppo] shards`: groups per minibatch whose gradients ran in parallel.
     pub shards: usize,
+    /// `[ppo] fused_linear_pairs` (the FLOP count above is the fused one then).
+    pub fused_linear_pairs: bool,
     /// The untimed first update's losses: the batch and the seed are fixed, so two builds that
     /// print different values here differ in numerics (a reduction order), not only in speed.
     pub first_update: FirstUpdate,
@@ -66,8 +68,14 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
     let samples: usize = batch.iter().map(|r| r.steps * r.envs).sum();
     let visible: Vec<usize> = batch.iter().flat_map(|r| r.visible.iter().map(|&v| v as usize)).collect();
     // Per step the network runs on B envs at once; FLOPs scale with the visible rows.
-    let forward: u64 = visible.chunks(b.envs).map(|step| b.network.flops_per_step(step)).sum();
-    let flop = 3.0 * b.ppo.epochs as f64 * forward as f64;
+    let mut forward = visible.chunks(b.envs).map(|step| b.network.flops_per_step(step)).sum::<u64>() as f64;
+    if b.ppo.fused_linear_pairs {
+        // 4 of the 7 a² multiply-adds per pedestrian row go; the 4 weight products come per minibatch.
+        let (a, f) = (b.network.attn_dim as f64, b.network.human_feat as f64);
+        let rows: usize = visible.iter().sum();
+        forward += 2.0 * (b.ppo.minibatches as f64 * (3.0 * a * a * a + a * a * f) - 4.0 * a * a * rows as f64);
+    }
+    let flop = 3.0 * b.ppo.epochs as f64 * forward;
     let first = ppo.update(&batch, 0);
     let mut times = Vec::with_capacity(b.updates);
     for _ in 0..b.updates {
@@ -96,6 +104,7 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         burn_features: if cfg!(feature = "simd") { vec!["simd"] } else { Vec::new() },
         kernel_threads: rayon::current_num_threads(),
         shards: b.ppo.shards,
+        fused_linear_pairs: b.ppo.fused_linear_pairs,
         first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
 }

@@ -123,6 +123,43 @@ fn packed_computation_equals_padded_one() {
 }
 
 #[test]
+fn fused_linear_pairs_give_the_same_outputs_and_gradients() {
+    let ad = dev().autodiff();
+    let detected = [1usize, 3, 7, 2, 5, 1];
+    for (cfg, width) in [(PolicyConfig::paper(42), 42), (PolicyConfig::fast(14), 14)] {
+        let net = cfg.init(11, &ad);
+        let obs = padded_batch(&detected, width, 3).packed();
+        let h = random_h(detected.len(), 128, 4, &ad);
+        let m = t1(vec![1.0, 0.0, 1.0, 1.0, 0.0, 1.0], &ad);
+        // Each pass on its own fork, so that the two backward passes walk separate graphs.
+        let run = |fused: bool| {
+            let net = net.clone().fork(&ad);
+            let o = if fused { net.forward_sequence_fused(&obs, h.clone(), m.clone()) } else { net.forward_sequence(&obs, h.clone(), m.clone()) };
+            let out = (vec1(o.value.clone()), vec2(o.mean.clone()), vec2(o.hidden.clone()));
+            let loss = o.value.sum() + o.mean.sum() + o.hidden.sum();
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            let mha = &net.multihead_attn;
+            let g = [&net.q_linear.weight, &mha.query.weight, &mha.value.weight, &mha.output.weight, &net.spatial_linear.weight, &net.spatial_embed_0.weight];
+            let mut weights: Vec<Vec<f32>> = g.iter().map(|p| vec2(grads.get::<2>(p.id).expect("a gradient"))).collect();
+            // Not the key biases: softmax ignores a shift shared by all keys, so their gradient is 0.
+            let b = [&net.q_linear.bias, &mha.value.bias, &mha.output.bias];
+            weights.extend(b.iter().map(|p| vec1(grads.get::<1>(p.as_ref().unwrap().id).expect("a gradient"))));
+            (out, weights)
+        };
+        let ((a, ga), (b, gb)) = (run(false), run(true));
+        for (x, y) in [(&a.0, &b.0), (&a.1, &b.1), (&a.2, &b.2)] {
+            let diff = max_abs_diff(x, y);
+            assert!(diff < 1e-5, "D = {width}: fused outputs differ by {diff}");
+        }
+        for (k, (x, y)) in ga.iter().zip(&gb).enumerate() {
+            let scale = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let diff = max_abs_diff(x, y);
+            assert!(scale > 0.0 && diff <= 1e-4 * scale, "D = {width}, gradient {k}: differs by {diff} (largest entry {scale})");
+        }
+    }
+}
+
+#[test]
 fn score_scale_is_fixed_by_config_not_tensor_size() {
     let d = dev();
     assert_eq!(PolicyConfig::paper(42).rh_score_scale(), 7.5);
