@@ -371,6 +371,15 @@ fn linear_pair(first: &Linear, second: &Linear, x: Tensor<2>) -> Tensor<2> {
     }
 }
 
+/// How [`PolicyNet::graph_features`] computes: over the valid rows only, the same with linear
+/// pairs fused, or the authors' way over every slot.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Features {
+    Packed,
+    PackedFused,
+    Dense,
+}
+
 fn tensor2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::<2>::from_data(TensorData::new(v, shape), device)
 }
@@ -385,7 +394,7 @@ impl PolicyNet {
     /// step at a time with `h ← GRU(x_t, h·m_t)` (spec §4.4). Everything but the GRU is batched
     /// over all T·B rows.
     pub fn forward_sequence(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
-        let x = self.graph_features(obs, &h0.device(), false, false);
+        let x = self.graph_features(obs, &h0.device(), Features::Packed);
         self.recurrent_heads(x, h0, masks)
     }
 
@@ -396,7 +405,7 @@ impl PolicyNet {
     /// products cost `attn_dim³` per call, so this pays on the learner's minibatches (thousands
     /// of rows), not on an actor's step (tens).
     pub fn forward_sequence_fused(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
-        let x = self.graph_features(obs, &h0.device(), false, true);
+        let x = self.graph_features(obs, &h0.device(), Features::PackedFused);
         self.recurrent_heads(x, h0, masks)
     }
 
@@ -404,7 +413,7 @@ impl PolicyNet {
     /// layers, padded ones masked in the attentions. Reference for tests; same outputs as
     /// [`forward_sequence`](Self::forward_sequence) up to rounding.
     pub fn forward_dense(&self, obs: &ObsBatch, h0: Tensor<2>, masks: Tensor<1>) -> PolicyOutput {
-        let x = self.graph_features(obs, &h0.device(), true, false);
+        let x = self.graph_features(obs, &h0.device(), Features::Dense);
         self.recurrent_heads(x, h0, masks)
     }
 
@@ -426,7 +435,7 @@ impl PolicyNet {
     }
 
     /// GRU input `[rows, 2·gru_embed]` = cat(ReLU(G1(r)), ReLU(G2(c))) (spec §4.2 items 1–6).
-    fn graph_features(&self, obs: &ObsBatch, device: &Device, dense: bool, fused: bool) -> Tensor<2> {
+    fn graph_features(&self, obs: &ObsBatch, device: &Device, features: Features) -> Tensor<2> {
         let ego;
         let obs = if self.input_frame == InputFrame::Ego {
             ego = ego_frame(obs);
@@ -440,7 +449,7 @@ impl PolicyNet {
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);
         let (s, d) = (obs.slots, obs.width);
-        let c = if dense {
+        let c = if features == Features::Dense {
             let x = tensor2(obs.spatial.clone(), [b * s, d], device);
             let pad = |t: Tensor<2>| {
                 let f = t.dims()[1];
@@ -450,14 +459,14 @@ impl PolicyNet {
                 let f = t.dims()[2];
                 t.reshape([b * s, f])
             };
-            let hum = self.pedestrian_features(x, pad, unpad, &layout, fused);
+            let hum = self.pedestrian_features(x, pad, unpad, &layout, false);
             let f = hum.dims()[1];
             let keys = pad(self.spatial_edge_layer.forward(hum.clone())); // [B, S, rh]
             let scores = keys.matmul(a.unsqueeze_dim::<3>(2)).reshape([b, s]); // [B, S]
             self.rh_attention(scores, hum.reshape([b, s, f]), &layout)
         } else {
             let x = tensor2(obs.valid_rows(), [layout.nv, d], device);
-            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout, fused);
+            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout, features == Features::PackedFused);
             let keys = self.spatial_edge_layer.forward(hum.clone()); // [Nv, rh]
             let a_rows = a.select(0, layout.row_env.clone());
             let scores = (keys * a_rows).sum_dim(1); // [Nv, 1]

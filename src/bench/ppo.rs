@@ -70,10 +70,12 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
     // Per step the network runs on B envs at once; FLOPs scale with the visible rows.
     let mut forward = visible.chunks(b.envs).map(|step| b.network.flops_per_step(step)).sum::<u64>() as f64;
     if b.ppo.fused_linear_pairs {
-        // 4 of the 7 a² multiply-adds per pedestrian row go; the 4 weight products come per minibatch.
+        // 4 of the 7 a² multiply-adds per pedestrian row go; the 4 weight products come per
+        // forward call, one per shard of each minibatch.
         let (a, f) = (b.network.attn_dim as f64, b.network.human_feat as f64);
         let rows: usize = visible.iter().sum();
-        forward += 2.0 * (b.ppo.minibatches as f64 * (3.0 * a * a * a + a * a * f) - 4.0 * a * a * rows as f64);
+        let calls = (b.ppo.minibatches * b.ppo.shards) as f64;
+        forward += 2.0 * (calls * (3.0 * a * a * a + a * a * f) - 4.0 * a * a * rows as f64);
     }
     let flop = 3.0 * b.ppo.epochs as f64 * forward;
     let first = ppo.update(&batch, 0);
