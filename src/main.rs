@@ -128,17 +128,28 @@ enum PredictorCommand {
     Render(predictor::figure::Args),
 }
 
+/// Commands that only compute and print. They die quietly on a closed pipe (`crowdnav scenarios |
+/// head`) like other Unix tools; every other command talks to peers, and there a peer that closes
+/// its socket while we write must cost that link, not the process, so SIGPIPE stays ignored
+/// (Rust's default) and the write fails with EPIPE instead.
+fn prints_only(command: &Command) -> bool {
+    matches!(
+        command,
+        Command::Scenarios(_) | Command::Eval(_) | Command::Render(_) | Command::Plot(_) | Command::Policies(_) | Command::Validate(_) | Command::Predictor(_)
+    )
+}
+
 fn main() {
-    // Die quietly on a closed pipe (`crowdnav scenarios | head`) like other Unix tools, instead of
-    // panicking on the next print.
+    let cli = Cli::parse();
     #[cfg(unix)]
-    // SAFETY: called before any thread starts; restores the default disposition of one signal.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    if prints_only(&cli.command) {
+        // SAFETY: called before any thread starts; restores the default disposition of one signal.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
     }
     let filter = tracing_subscriber::EnvFilter::try_from_env("CROWDNAV_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
-    let cli = Cli::parse();
     let data = cli.data.as_deref();
     let result = match cli.command {
         Command::Scenarios(a) => scenarios::run(a, data),

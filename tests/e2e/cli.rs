@@ -1,8 +1,10 @@
 //! The `crowdnav` binary as a user runs it: JSON contracts other tools rely on, the published
 //! Human-Driver row, and clear errors for bad input.
 
+use std::os::unix::process::ExitStatusExt;
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
 
 fn data_dir() -> PathBuf {
     std::env::var_os("CROWDNAV_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
@@ -329,4 +331,43 @@ fn predictor_render_draws_two_models_on_a_test_window() {
     assert!(w > 400 && h > 400, "{w}×{h}");
     fails_with(&["predictor", "render", "--window", "99999", "--out", out.to_str().unwrap()], "the test split has windows 0..1081");
     std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn a_router_survives_sigpipe_and_a_printing_command_dies_of_it_quietly() {
+    // A peer that closes its socket while the process writes to it raises SIGPIPE: a serving
+    // process must lose that link, not its life.
+    let mut router = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(["router", "--listen", "tcp/127.0.0.1:0"])
+        .env("CROWDNAV_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let pid = router.id() as libc::pid_t;
+    let signal = |sig: libc::c_int| {
+        // SAFETY: kill(2) on a child we spawned and have not reaped.
+        unsafe { libc::kill(pid, sig) };
+    };
+    signal(libc::SIGPIPE);
+    std::thread::sleep(Duration::from_millis(500));
+    let alive = router.try_wait().unwrap().is_none();
+    signal(libc::SIGTERM);
+    let _ = router.wait();
+    assert!(alive, "the router died of SIGPIPE");
+
+    // `crowdnav scenarios | head`: the reader goes away, the printer ends by SIGPIPE, no panic.
+    let mut printer = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
+        .args(["scenarios"])
+        .env("CROWDNAV_DATA_DIR", data_dir())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(printer.stdout.take());
+    let out = printer.wait_with_output().unwrap();
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?}: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
 }
