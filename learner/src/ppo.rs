@@ -826,31 +826,18 @@ mod tests {
     #[test]
     fn the_kernel_pool_size_does_not_change_an_update() {
         // `paper` widths, so that burn splits the matmuls across the pool's threads: a minibatch
-        // of 120 steps with 1–4 visible pedestrians each gives ≈ 300 rows × 512 × 512
+        // of 90 steps with 1–4 visible pedestrians each gives ≈ 225 rows × 512 × 512
         // multiply-adds per projection, above burn-flex's parallel threshold of 192³.
-        let pc = PolicyConfig::paper(14);
-        let cfg = PpoConfig { epochs: 1, ..PpoConfig::default() };
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| {
-                let mut ppo = Ppo::new(cfg.clone(), pc.clone(), 11, Device::flex().autodiff());
-                let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 4, 4)).collect();
-                let s = ppo.update(&batch, 0);
-                ((s.policy_loss, s.value_loss, s.grad_norm), outputs(&ppo, &batch[0]))
-            })
-        };
-        let (one, two) = (run(1), run(2));
-        assert_eq!(one.0, two.0);
-        assert_eq!(one.1, two.1);
+        let run = |threads: usize| probe_update(PolicyConfig::paper(14), PpoConfig { epochs: 1, ..PpoConfig::default() }, threads);
+        assert_eq!(run(1), run(2));
     }
 
-    /// One update of a fresh `fast` network (2 epochs) on 2 chunks × 3 envs, on a pool of
-    /// `threads`: its losses and diagnostics, and the updated network's outputs on chunk 0.
-    fn probe_update(cfg: PpoConfig, threads: usize) -> ([f64; 6], Vec<f32>) {
-        let pc = PolicyConfig::fast(14);
+    /// One update of a fresh `pc` network on 2 chunks × 3 envs, on a pool of `threads`: its
+    /// losses and diagnostics, and the updated network's outputs on chunk 0.
+    fn probe_update(pc: PolicyConfig, cfg: PpoConfig, threads: usize) -> ([f64; 6], Vec<f32>) {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
-            let mut ppo = Ppo::new(PpoConfig { epochs: 2, ..cfg }, pc.clone(), 11, Device::flex().autodiff());
+            let mut ppo = Ppo::new(cfg, pc.clone(), 11, Device::flex().autodiff());
             let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&ppo.model.valid(), &pc, 0, i, 3, 4)).collect();
             let s = ppo.update(&batch, 0);
             ([s.policy_loss, s.value_loss, s.entropy, s.grad_norm, s.clip_fraction, s.approx_kl], outputs(&ppo, &batch[0]))
@@ -870,7 +857,7 @@ mod tests {
     fn sharded_gradients_are_the_single_pass_gradients_up_to_rounding() {
         // 2 minibatches of 3 sequences: 2 shards hold 2 and 1 of them, so the shares (2/3, 1/3)
         // are unequal and a wrong weighting would show in the gradient norm.
-        let sharded = |shards: usize, threads: usize| probe_update(PpoConfig { shards, ..PpoConfig::default() }, threads);
+        let sharded = |shards: usize, threads: usize| probe_update(PolicyConfig::fast(14), PpoConfig { epochs: 2, shards, ..PpoConfig::default() }, threads);
         let one = sharded(1, 2);
         for shards in [2, 3] {
             let a = sharded(shards, 1);
@@ -883,7 +870,7 @@ mod tests {
 
     #[test]
     fn fused_linear_pairs_change_an_update_only_by_rounding() {
-        let fused = |on: bool| probe_update(PpoConfig { fused_linear_pairs: on, ..PpoConfig::default() }, 1);
+        let fused = |on: bool| probe_update(PolicyConfig::fast(14), PpoConfig { epochs: 2, fused_linear_pairs: on, ..PpoConfig::default() }, 1);
         let (separate, joined) = (fused(false), fused(true));
         assert_ne!(separate, joined, "the option changes nothing");
         assert_close(&separate, &joined, "fused linear pairs");

@@ -353,10 +353,10 @@ fn a_router_survives_sigpipe_and_a_printing_command_dies_of_it_quietly() {
     };
     signal(libc::SIGPIPE);
     std::thread::sleep(Duration::from_millis(500));
-    let alive = router.try_wait().unwrap().is_none();
+    let exited = router.try_wait().unwrap();
     signal(libc::SIGTERM);
     let _ = router.wait();
-    assert!(alive, "the router died of SIGPIPE");
+    assert!(exited.is_none(), "the router exited after SIGPIPE: {exited:?}");
 
     // `crowdnav scenarios | head`: the reader goes away, the printer ends by SIGPIPE, no panic.
     let mut printer = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
