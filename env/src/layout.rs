@@ -8,11 +8,16 @@ use crate::config::{EnvConfig, PredictionMode};
 /// r, gx, gy, v_pref, θ]`.
 pub const ROBOT_WIDTH: usize = 2 + 7;
 
-/// No observation feature of this env reaches this magnitude: positions, offsets and padding are
-/// tens of metres, speeds a few m/s, an unwrapped heading at most `max_heading_change` per frame
-/// over [`crate::MAX_EPISODE_FRAMES`], and a predicted variance of (100 m)² would mean no
-/// prediction at all. What a learner admits from actors.
+/// No observation feature of this env but the predicted covariances reaches this magnitude:
+/// positions, offsets and padding are tens of metres, speeds a few m/s, an unwrapped heading at
+/// most `max_heading_change` per frame over [`crate::MAX_EPISODE_FRAMES`]. What a learner admits
+/// from actors.
 pub const OBSERVATION_BOUND: f32 = 1e4;
+
+/// No entry of a predicted 2×2 covariance reaches this magnitude, m². The predictors' σ = exp(s)
+/// is unclamped, as the authors' is, and with dropout on their UAW-PCG gave a variance of 1.08e4
+/// (σ ≈ 104 m) in a training run, beyond [`OBSERVATION_BOUND`]; σ = 10⁶ m is no forecast at all.
+pub const COVARIANCE_BOUND: f32 = 1e12;
 
 /// What a pedestrian row holds, by prediction mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,6 +73,16 @@ impl ObsLayout {
     pub fn offsets(self) -> Vec<usize> {
         let predicted = if self == ObsLayout::Offset { 0 } else { HORIZON };
         std::iter::once(0).chain((0..predicted).map(|k| self.mean(k))).collect()
+    }
+
+    /// A bound per column: `covariance` in the 2×2 matrices, `observation` elsewhere (the env's
+    /// own are [`COVARIANCE_BOUND`] and [`OBSERVATION_BOUND`]).
+    pub fn column_bounds(self, observation: f32, covariance: f32) -> Vec<f32> {
+        let mut bounds = vec![observation; self.width()];
+        for c in self.covariances() {
+            bounds[c..c + 4].fill(covariance);
+        }
+        bounds
     }
 
     /// Where every row-major 2×2 matrix of a row starts: the dummy identity, then the covariances.

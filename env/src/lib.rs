@@ -24,7 +24,7 @@ pub const HORIZON: usize = 6;
 
 pub use config::{ConfigError, EnvConfig, MAX_EPISODE_FRAMES, PredictionMode};
 pub use dataset::{DataError, Dataset};
-pub use layout::{OBSERVATION_BOUND, ObsLayout, ROBOT_WIDTH};
+pub use layout::{COVARIANCE_BOUND, OBSERVATION_BOUND, ObsLayout, ROBOT_WIDTH};
 pub use metrics::{EpisodeRecord, MeanStd, MetricOptions, Outcome, Summary};
 pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
 pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};

@@ -113,6 +113,8 @@ def observation_space(spec: _core.EnvSpec) -> spaces.Dict:
     """
     bound = max(float(_core.OBSERVATION_BOUND), abs(spec.padding_value))
     m, w, v = spec.max_pedestrians, spec.width, spec.max_vehicles
+    # Per column: the predicted covariances (UAW-PCG rows) reach beyond the other features.
+    rows = np.broadcast_to(np.maximum(np.asarray(spec.spatial_bounds, np.float32), np.float32(bound)), (m, w))
 
     def box(*shape: int) -> spaces.Box:
         return spaces.Box(-bound, bound, shape, np.float32)
@@ -120,7 +122,7 @@ def observation_space(spec: _core.EnvSpec) -> spaces.Dict:
     d = {
         "robot_node": box(7),
         "temporal_edges": box(2),
-        "spatial_edges": box(m, w),
+        "spatial_edges": spaces.Box(-rows, rows, (m, w), np.float32),
         "visible_masks": spaces.Box(0, 1, (m,), np.bool_),
         "detected_human_num": spaces.Box(1.0, float(m), (1,), np.float32),
     }

@@ -26,7 +26,8 @@ pub(crate) fn reset_needed(message: String) -> PyErr {
     ResetNeeded::new_err(message)
 }
 
-/// The observation space's bounds: no feature of the env reaches this magnitude.
+/// The observation space's bounds: no feature of the env reaches this magnitude but the predicted
+/// covariances, which have their own (`EnvSpec.spatial_bounds`, per column).
 pub use crowdnav_env::OBSERVATION_BOUND;
 
 #[pymodule]

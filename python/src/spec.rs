@@ -282,6 +282,13 @@ impl EnvSpec {
         self.width()
     }
 
+    /// The magnitude no feature of each pedestrian-row column reaches (`width` of them): the
+    /// predicted covariances have a bound of their own.
+    #[getter]
+    fn spatial_bounds(&self) -> Vec<f32> {
+        crowdnav_env::ObsLayout::of(&self.cfg).column_bounds(crowdnav_env::OBSERVATION_BOUND, crowdnav_env::COVARIANCE_BOUND)
+    }
+
     #[getter]
     fn max_pedestrians(&self) -> usize {
         self.cfg.splits.max_pedestrians

@@ -55,6 +55,13 @@ def test_observation_dict_and_action_box(kwargs, width, uaw):
     assert env.action_space == gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     spec = env.unwrapped.crowdnav_spec
     assert (spec.width, spec.uncertainty_aware) == (width, uaw)
+    # The predicted covariances (UAW rows: the dummy identity at 2..6, then one 2x2 per step from 18)
+    # may reach far beyond the other features, and the space says so, column by column.
+    high = sp["spatial_edges"].high[0]
+    covariance = np.zeros(width, bool)
+    if uaw:
+        covariance[2:6] = covariance[18:] = True
+    assert np.all(high[covariance] == np.float32(1e12)) and np.all(high[~covariance] == crowdnav_py.OBSERVATION_BOUND)
     obs, info = env.reset(seed=3)
     assert obs in sp and isinstance(info["scenario"], int)
     # Padding: rows past the visible ones hold the padding value; the mask marks the visible rows.

@@ -9,7 +9,7 @@
 
 use std::collections::{HashMap, HashSet, VecDeque};
 
-use crowdnav_env::{EnvConfig, MAX_EPISODE_FRAMES, OBSERVATION_BOUND, Outcome, ROBOT_WIDTH};
+use crowdnav_env::{COVARIANCE_BOUND, EnvConfig, MAX_EPISODE_FRAMES, OBSERVATION_BOUND, ObsLayout, Outcome, ROBOT_WIDTH};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, WireError, tensor};
 use serde::Serialize;
 
@@ -79,8 +79,10 @@ pub const MAX_ENVS: usize = 4096;
 pub struct ValueBounds {
     /// |reward| of one step: [`EnvConfig::reward_bound`].
     pub reward: f32,
-    /// |feature| of an observation: [`OBSERVATION_BOUND`].
+    /// |feature| of an observation but a predicted covariance: [`OBSERVATION_BOUND`].
     pub observation: f32,
+    /// |entry| of a predicted covariance in a pedestrian row: [`COVARIANCE_BOUND`].
+    pub covariance: f32,
     /// |value estimate|: no return exceeds `reward` × [`MAX_EPISODE_FRAMES`].
     pub value: f32,
     /// |action| and |log-prob|: μ = tanh(·) lies in [−1, 1] and σ is the policy's own, so a
@@ -98,6 +100,7 @@ impl ValueBounds {
         ValueBounds {
             reward: reward as f32,
             observation: OBSERVATION_BOUND,
+            covariance: COVARIANCE_BOUND,
             value: (reward * MAX_EPISODE_FRAMES as f64) as f32,
             policy_output: 1e4,
             hidden: 1.0,
@@ -402,10 +405,20 @@ impl ReplayStore {
         let none: &[f32] = &[];
         let boot = |f: fn(&BootstrapObs) -> &[f32]| r.bootstrap.as_ref().map_or(none, f);
         let bd = self.cfg.bounds;
+        // Pedestrian rows column by column: the covariances have a bound of their own.
+        let columns = ObsLayout::of_width(d).map_or_else(|| vec![bd.observation; d], |l| l.column_bounds(bd.observation, bd.covariance));
+        for (name, v) in [("spatial", r.spatial.as_slice()), ("bootstrap_spatial", boot(|o| &o.spatial))] {
+            if !v.chunks_exact(d).all(|row| row.iter().zip(&columns).fold(true, |ok, (x, b)| ok & (x.abs() <= *b))) {
+                if !v.iter().all(|x| x.is_finite()) {
+                    return Err(Reject::NonFinite(name));
+                }
+                let (value, bound) = v.iter().zip(columns.iter().cycle()).find(|(x, b)| x.abs() > **b).map(|(x, b)| (*x, *b)).unwrap_or_default();
+                return Err(Reject::OutOfRange { field: name, value, bound });
+            }
+        }
         // Masks, timeouts and visible counts are checked for exact values below.
-        let fields: [(&'static str, &[f32], f32); 14] = [
+        let fields: [(&'static str, &[f32], f32); 12] = [
             ("robot", &r.robot, bd.observation),
-            ("spatial", &r.spatial, bd.observation),
             ("visible", &r.visible, f32::MAX),
             ("actions", &r.actions, bd.policy_output),
             ("log_probs", &r.log_probs, bd.policy_output),
@@ -416,7 +429,6 @@ impl ReplayStore {
             ("next_values", &r.next_values, bd.value),
             ("hidden", &r.hidden, bd.hidden),
             ("bootstrap_robot", boot(|o| &o.robot), bd.observation),
-            ("bootstrap_spatial", boot(|o| &o.spatial), bd.observation),
             ("bootstrap_visible", boot(|o| &o.visible), f32::MAX),
         ];
         for (name, v, bound) in fields {

@@ -24,6 +24,11 @@ fn cfg() -> AdmissionConfig {
 }
 
 fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -> RolloutChunk {
+    chunk_of_width(actor, incarnation, sequence, version, b, D)
+}
+
+/// A chunk whose pedestrian rows are `d` wide.
+fn chunk_of_width(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize, d: usize) -> RolloutChunk {
     let s = 2;
     let f = |shape: &[usize], v: f32| Tensor::from_f32(shape, &vec![v; shape.iter().product()]);
     RolloutChunk {
@@ -34,7 +39,7 @@ fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -
         steps: T as u32,
         envs: b as u32,
         robot: Some(f(&[T, b, 9], 0.5)),
-        spatial: Some(f(&[T, b, s, D], 1.0)),
+        spatial: Some(f(&[T, b, s, d], 1.0)),
         visible: Some(f(&[T, b], 2.0)),
         actions: Some(f(&[T, b, 2], 0.1)),
         log_probs: Some(f(&[T, b], -1.0)),
@@ -47,7 +52,7 @@ fn chunk(actor: &str, incarnation: u64, sequence: u64, version: u64, b: usize) -
         episodes: vec![],
         mac: Default::default(),
         bootstrap_robot: Some(f(&[b, 9], 0.5)),
-        bootstrap_spatial: Some(f(&[b, s, D], 1.0)),
+        bootstrap_spatial: Some(f(&[b, s, d], 1.0)),
         bootstrap_visible: Some(f(&[b], 1.0)),
     }
 }
@@ -265,4 +270,34 @@ fn a_flood_from_ever_new_senders_is_counted_but_neither_logged_nor_remembered_wi
     }
     assert_eq!(s.senders.len(), MAX_SENDERS);
     assert_eq!(s.stats().rejected["too_many_senders"], 5);
+}
+
+/// The authors' UAW-PCG with dropout on predicted a variance of 1.08e4 m² in a training run: such
+/// a chunk is the env's own and is admitted, while an offset that large, or a covariance beyond
+/// any forecast, is not. (Refusing it stalled that sync-mode run: the actor sent it again and again.)
+#[test]
+fn a_large_predicted_covariance_is_admitted_and_a_large_offset_is_not() {
+    let layout = ObsLayout::UncertaintyAware;
+    let d = layout.width();
+    let mut s = ReplayStore::new(AdmissionConfig { spatial_width: d, ..cfg() });
+    s.set_version(1);
+    let with = |seq: u64, column: usize, value: f32, bootstrap: bool| {
+        let mut c = chunk_of_width("a", 1, seq, 1, 2, d);
+        let t = if bootstrap { c.bootstrap_spatial.as_mut() } else { c.spatial.as_mut() }.unwrap();
+        let mut v = t.to_f32("spatial").unwrap();
+        v[d + column] = value;
+        *t = Tensor::from_f32(&t.dims(), &v);
+        c
+    };
+    let variance = layout.cov(2) + 3;
+    let covariance = layout.cov(4) + 1;
+    admit(&mut s, &with(0, variance, 1.08e4, false)).unwrap();
+    admit(&mut s, &with(1, covariance, -5e11, true)).unwrap();
+    for (column, value, bootstrap) in [(0, 1.08e4, false), (layout.mean(3) + 1, -2e4, true), (variance, 2e12, false), (covariance, -2e12, true)] {
+        let e = admit(&mut s, &with(2, column, value, bootstrap)).unwrap_err();
+        assert_eq!(e.kind(), "out_of_range", "column {column}, {value}: {e}");
+        let bound = if layout.covariances().iter().any(|&c| (c..c + 4).contains(&column)) { COVARIANCE_BOUND } else { OBSERVATION_BOUND };
+        assert!(e.to_string().contains(&format!("{value}")) && e.to_string().contains(&format!("{bound}")), "{e}");
+    }
+    assert_eq!(s.len(), 2);
 }
