@@ -77,6 +77,13 @@ pub struct RunArgs {
     /// lost machine loses at most the seed in progress.
     #[arg(long)]
     commit: bool,
+    /// Seeds to train at once. In sync mode one training leaves part of the machine idle (its
+    /// actors wait out each update, its learner each rollout), so several at once finish sooner;
+    /// each seed's results are the ones it gets alone (sync training is reproducible), only its
+    /// timings (`step (ms)`) are taken on a busier machine. With more than one, each training's
+    /// console goes to `<run dir>/logs/learner.log`.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    jobs: u16,
 }
 
 #[derive(clap::Args, Debug)]
@@ -197,6 +204,16 @@ impl Experiment {
         r.seeds.as_deref().unwrap_or(&self.experiment.seeds)
     }
 
+    /// Where a seed's results go (committed): `results/<experiment>/<run>/seed-<s>`.
+    fn seed_results(&self, r: &RunSpec, seed: u64) -> PathBuf {
+        self.results_dir().join(&r.name).join(format!("seed-{seed}"))
+    }
+
+    /// Where a seed trains (not committed): `runs/<experiment>/<run>/seed-<s>`.
+    fn seed_run_dir(&self, r: &RunSpec, seed: u64) -> PathBuf {
+        self.runs_dir().join(&r.name).join(format!("seed-{seed}"))
+    }
+
     fn steps(&self, r: &RunSpec) -> u64 {
         r.total_env_steps.unwrap_or(self.experiment.total_env_steps)
     }
@@ -286,11 +303,10 @@ fn ship(args: &ShipArgs) -> anyhow::Result<()> {
     for o in &args.only {
         ensure!(e.runs.iter().any(|r| &r.name == o), "--only {o}: no run of that name in {}", args.file.display());
     }
-    let results = e.results_dir();
     for r in e.runs.iter().filter(|r| args.only.is_empty() || args.only.contains(&r.name)) {
         let mut done = Vec::new();
         for &seed in e.seeds(r) {
-            let p = results.join(&r.name).join(format!("seed-{seed}")).join(TEST_FILE);
+            let p = e.seed_results(r, seed).join(TEST_FILE);
             if p.is_file() {
                 done.push((seed, read_json(&p)?));
             }
@@ -304,7 +320,7 @@ fn ship(args: &ShipArgs) -> anyhow::Result<()> {
             tracing::warn!("{}: no finished seed, nothing shipped", r.name);
             continue;
         };
-        let from = results.join(&r.name).join(format!("seed-{seed}")).join("policy");
+        let from = e.seed_results(r, *seed).join("policy");
         let policy = crowdnav_policy::TrainedPolicy::load(&from)?;
         let (_, mut manifest) = crowdnav_checkpoint::read_manifest(&from)?;
         // The spec written out (format 2); the optimizer state stays behind.
@@ -367,27 +383,73 @@ fn run_all(args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {
             continue;
         }
         tracing::info!("baseline {}: evaluating on the test split", b.name);
-        let summary = test_eval(&b.planner_args()?, &out, data)?;
+        let summary = test_eval(&b.planner_args()?, &out, data, Console::Inherit)?;
         write_json(&out.join(TEST_FILE), &serde_json::json!({ "baseline": b.name, "summary": summary }))?;
         finished(args.commit, &out, &format!("experiment {}: baseline {} (test success {:.3})", e.experiment.name, b.name, summary.success_rate))?;
     }
+    let mut pending = Vec::new();
     for r in e.runs.iter().filter(|r| wanted(&r.name)) {
         for &seed in e.seeds(r).iter().filter(|s| args.seed.is_empty() || args.seed.contains(s)) {
-            let out = results.join(&r.name).join(format!("seed-{seed}"));
-            if out.join(TEST_FILE).is_file() {
+            if e.seed_results(r, seed).join(TEST_FILE).is_file() {
                 tracing::info!("{} seed {seed}: finished, skipped", r.name);
-                continue;
+            } else {
+                pending.push((r, seed));
             }
-            let success = run_seed(&e, r, seed, &out, data).with_context(|| format!("run `{}` seed {seed}", r.name))?;
-            finished(args.commit, &out, &format!("experiment {}: {} seed {seed} (test success {success:.3})", e.experiment.name, r.name))?;
         }
     }
-    Ok(())
+    run_seeds(&e, &pending, args, data)
+}
+
+/// Runs the pending seeds, `--jobs` at a time, in the file's order. A failed seed stops the
+/// start of further ones; the seeds already running finish (and commit) first.
+fn run_seeds(e: &Experiment, pending: &[(&RunSpec, u64)], args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let errors = Mutex::new(Vec::new());
+    // Two commits at once would race for git's index lock.
+    let git = Mutex::new(());
+    let console = if args.jobs > 1 { Console::LearnerLog } else { Console::Inherit };
+    std::thread::scope(|s| {
+        for _ in 0..usize::from(args.jobs).min(pending.len()) {
+            s.spawn(|| {
+                while !failed.load(Ordering::SeqCst) {
+                    let Some(&(r, seed)) = pending.get(next.fetch_add(1, Ordering::SeqCst)) else { break };
+                    let out = e.seed_results(r, seed);
+                    let result = run_seed(e, r, seed, &out, data, console).with_context(|| format!("run `{}` seed {seed}", r.name)).and_then(|success| {
+                        let _one = git.lock().unwrap_or_else(|p| p.into_inner());
+                        finished(args.commit, &out, &format!("experiment {}: {} seed {seed} (test success {success:.3})", e.experiment.name, r.name))
+                    });
+                    if let Err(err) = result {
+                        tracing::error!("{err:#}");
+                        failed.store(true, Ordering::SeqCst);
+                        errors.lock().unwrap_or_else(|p| p.into_inner()).push(err);
+                    }
+                }
+            });
+        }
+    });
+    let mut errors = errors.into_inner().unwrap_or_else(|p| p.into_inner());
+    match errors.len() {
+        0 => Ok(()),
+        1 => Err(errors.remove(0)),
+        n => anyhow::bail!("{n} seeds failed: {}", errors.iter().map(|e| format!("{e:#}")).collect::<Vec<_>>().join("; ")),
+    }
+}
+
+/// Where a seed's training writes its console and whether its validation rows and test progress
+/// bar show: on the terminal when seeds run one at a time; when several share it, the console goes
+/// to the run directory's `logs/learner.log` (beside the actors' logs) and the rest stays hidden.
+#[derive(Debug, Clone, Copy)]
+enum Console {
+    Inherit,
+    LearnerLog,
 }
 
 /// Trains (or resumes), validates, selects and tests one seed; returns its test success rate.
-fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Path>) -> anyhow::Result<f64> {
-    let dir = e.runs_dir().join(&r.name).join(format!("seed-{seed}"));
+fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Path>, console: Console) -> anyhow::Result<f64> {
+    let dir = e.seed_run_dir(r, seed);
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let cfg_path = dir.join("experiment.toml");
     std::fs::write(&cfg_path, e.config_text(r, seed)?).with_context(|| format!("cannot write {}", cfg_path.display()))?;
@@ -409,13 +471,25 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
         if before > 0 {
             cmd.arg("--resume");
         }
+        if let Console::LearnerLog = console {
+            let logs = dir.join("logs");
+            std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
+            let path = logs.join("learner.log");
+            let log = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+            cmd.stdout(log.try_clone()?).stderr(log);
+        }
         let status = cmd.status().context("cannot start `crowdnav train`")?;
         ensure!(status.success(), "`crowdnav train` failed ({status}); its logs are in {}", dir.join("logs").display());
         let after = trained(&dir)?;
         ensure!(after >= steps, "training stopped at {after} of {steps} env steps; run the experiment again to resume it");
     }
     tracing::info!("{} seed {seed}: validating every checkpoint", r.name);
-    validate::validate_run(&dir, SplitArg::Validation, |_, _| true, Format::Table, data)?;
+    // Several seeds at once would interleave their validation tables: each logs its choice below.
+    let rows_to = match console {
+        Console::Inherit => Some(Format::Table),
+        Console::LearnerLog => None,
+    };
+    validate::validate_run(&dir, SplitArg::Validation, |_, _| true, rows_to, data)?;
     let rows = validate::read_rows(&dir)?;
     let (chosen, smoothed) =
         validate::select(&rows, SplitArg::Validation.name()).ok_or_else(|| anyhow::anyhow!("{}: no validated checkpoint", dir.display()))?;
@@ -426,7 +500,7 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
         chosen.version,
         chosen.success_rate
     );
-    let summary = test_eval(&PlannerArgs::policy(&ckpt), out, data)?;
+    let summary = test_eval(&PlannerArgs::policy(&ckpt), out, data, console)?;
     // The small artefacts; the chosen model without its optimizer state.
     let policy = out.join("policy");
     std::fs::create_dir_all(&policy)?;
@@ -449,10 +523,13 @@ fn run_seed(e: &Experiment, r: &RunSpec, seed: u64, out: &Path, data: Option<&Pa
 }
 
 /// The one test-split evaluation of a planner: `test_episodes.csv` into `out`, the summary back.
-fn test_eval(args: &PlannerArgs, out: &Path, data: Option<&Path>) -> anyhow::Result<crowdnav_env::Summary> {
+fn test_eval(args: &PlannerArgs, out: &Path, data: Option<&Path>, console: Console) -> anyhow::Result<crowdnav_env::Summary> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let Built { mut env, mut planner, .. } = args.build(data, SplitArg::Test)?;
     let bar = crate::output::progress(env.scenarios().len() as u64, "test");
+    if let Console::LearnerLog = console {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
     let records = crowdnav_env::evaluate(&mut env, planner.as_mut(), |_| bar.inc(1));
     bar.finish_and_clear();
     let opts = crowdnav_env::MetricOptions::default();
@@ -556,7 +633,7 @@ fn report(e: &Experiment) -> anyhow::Result<()> {
         let seeds = e.seeds(r);
         let mut records = Vec::new();
         for s in seeds {
-            let p = results.join(&r.name).join(format!("seed-{s}")).join(TEST_FILE);
+            let p = e.seed_results(r, *s).join(TEST_FILE);
             if p.is_file() {
                 records.push(read_json(&p)?);
             }
@@ -622,7 +699,7 @@ fn path_lengths(e: &Experiment, results: &Path) -> anyhow::Result<Vec<PathLength
     for r in &e.runs {
         let mut v = Vec::new();
         for s in e.seeds(r) {
-            let dir = results.join(&r.name).join(format!("seed-{s}"));
+            let dir = e.seed_results(r, *s);
             if dir.join(TEST_FILE).is_file() {
                 v.extend(successful_paths(&dir.join(EPISODES_FILE))?);
             }
@@ -766,7 +843,7 @@ fn curves(e: &Experiment, results: &Path) -> anyhow::Result<PathBuf> {
     for (k, r) in e.runs.iter().enumerate() {
         let (mut v, mut t) = (vec![], vec![]);
         for s in e.seeds(r) {
-            let dir = results.join(&r.name).join(format!("seed-{s}"));
+            let dir = e.seed_results(r, *s);
             if !dir.join(TEST_FILE).is_file() {
                 continue;
             }

@@ -99,12 +99,12 @@ fn pass(args: &Args, data: Option<&Path>) -> anyhow::Result<usize> {
     // The newest joins only in a one-off pass: when following, every checkpoint is the newest
     // once, and `--every` would mean nothing.
     let pick = |k: usize, n: usize| k.is_multiple_of(every) || (k + 1 == n && !args.follow);
-    validate_run(&args.run_dir, args.split, pick, args.format, data)
+    validate_run(&args.run_dir, args.split, pick, Some(args.format), data)
 }
 
 /// Appends a row for every checkpoint of `run_dir` that `pick(index, count)` takes and the file
-/// does not hold yet; returns how many it added.
-pub fn validate_run(run_dir: &Path, split: SplitArg, pick: impl Fn(usize, usize) -> bool, format: Format, data: Option<&Path>) -> anyhow::Result<usize> {
+/// does not hold yet, printing each as `print` says (`None`: not at all); returns how many it added.
+pub fn validate_run(run_dir: &Path, split: SplitArg, pick: impl Fn(usize, usize) -> bool, print: Option<Format>, data: Option<&Path>) -> anyhow::Result<usize> {
     let done: std::collections::HashSet<(u64, String)> = read_rows(run_dir)?.into_iter().map(|r| (r.version, r.split)).collect();
     let all = crowdnav_checkpoint::list(&run_dir.join("checkpoints"))?;
     let n = all.len();
@@ -130,9 +130,10 @@ pub fn validate_run(run_dir: &Path, split: SplitArg, pick: impl Fn(usize, usize)
         let path = run_dir.join(FILE);
         let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
         writeln!(f, "{line}")?;
-        match format {
-            Format::Json => println!("{line}"),
-            Format::Table => println!(
+        match print {
+            None => {}
+            Some(Format::Json) => println!("{line}"),
+            Some(Format::Table) => println!(
                 "version {:>6}  env steps {:>9}  {} success {:.2} collision {:.2} timeout {:.2}",
                 row.version, row.env_steps, row.split, row.success_rate, row.collision_rate, row.timeout_rate
             ),

@@ -4,6 +4,7 @@ mod common;
 
 mod cli;
 mod cluster_netns;
+mod experiment_e2e;
 mod faults;
 mod grpc_e2e;
 mod replay_service;

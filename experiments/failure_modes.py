@@ -1,0 +1,108 @@
+#!/usr/bin/env python3
+"""How the DRL seed-runs fail: the figures of the README's "How the runs fail" paragraph.
+
+Reads only committed results (results/<experiment>/<run>/seed-<s>/{test.json, test_episodes.csv});
+standard library only:
+
+    python3 experiments/failure_modes.py [--early-steps 10] [--rushing 6]
+
+A run *rushes* when at least --rushing of its test episodes end in a collision within the first
+--early-steps steps. Prints one line per seed-run, then the counts per group, Fisher's exact test
+of the prediction runs with r_pred against those without, and the Pearson correlation of test
+success with the mean nav time of the successful test episodes.
+"""
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+EXPERIMENTS = ["table3", "prediction_reward", "table5"]
+
+
+def group(experiment: str, run: str) -> str:
+    if run.startswith("drl-no-pred"):
+        return "no prediction"
+    if experiment == "table5":
+        return f"Table V {run.removeprefix('drl-uaw-pcg-')}"
+    if run.endswith("-no-rpred"):
+        return "prediction, no r_pred"
+    if run.endswith("-rpred-tenth"):
+        return "prediction, r_pred x 0.1"
+    return "prediction, r_pred"
+
+
+def fisher_two_sided(a: int, b: int, c: int, d: int) -> float:
+    """Fisher's exact test of the 2x2 table [[a, b], [c, d]], two-sided."""
+    n, row, col = a + b + c + d, a + b, a + c
+
+    def p(x: int) -> float:
+        return math.comb(row, x) * math.comb(n - row, col - x) / math.comb(n, col)
+
+    observed = p(a)
+    return sum(p(x) for x in range(max(0, col - (n - row)), min(row, col) + 1) if p(x) <= observed * (1 + 1e-9))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--results", type=Path, default=Path("results"))
+    ap.add_argument("--early-steps", type=int, default=10)
+    ap.add_argument("--rushing", type=int, default=6)
+    args = ap.parse_args()
+
+    runs = []
+    for experiment in EXPERIMENTS:
+        for test in sorted((args.results / experiment).glob("drl-*/seed-*/test.json")):
+            seed_dir = test.parent
+            rows = list(csv.DictReader(open(seed_dir / "test_episodes.csv")))
+            early = [r for r in rows if r["outcome"] == "collision" and int(r["steps"]) <= args.early_steps]
+            speeds = [float(r["speed_at_min_intrusion_mps"]) for r in early if r["speed_at_min_intrusion_mps"]]
+            success = [r for r in rows if r["outcome"] == "success"]
+            runs.append(
+                {
+                    "experiment": experiment,
+                    "run": seed_dir.parent.name,
+                    "seed": json.loads(test.read_text())["seed"],
+                    "group": group(experiment, seed_dir.parent.name),
+                    "success": len(success) / len(rows),
+                    "nav_time_s": sum(float(r["nav_time_s"]) for r in success) / len(success),
+                    "early": len(early),
+                    "speeds": speeds,
+                    "rushing": len(early) >= args.rushing,
+                }
+            )
+    for r in runs:
+        print(
+            f"{r['experiment']:18} {r['run']:28} seed {r['seed']}  test success {r['success']:.3f}  "
+            f"nav time {r['nav_time_s']:5.2f} s  collisions within {args.early_steps} steps {r['early']:2}"
+            f"{'  rushing' if r['rushing'] else ''}"
+        )
+    print()
+    groups = {}
+    for r in runs:
+        groups.setdefault(r["group"], []).append(r)
+    for name, rs in groups.items():
+        print(f"{name:28} rushing {sum(r['rushing'] for r in rs)} of {len(rs)}")
+    rushing = [r for r in runs if r["rushing"]]
+    other = [r for r in runs if not r["rushing"]]
+    speeds = sorted(s for r in rushing for s in r["speeds"])
+    print(f"\n{len(runs)} seed-runs; rushing {len(rushing)}: test success {min(r['success'] for r in rushing):.3f}-"
+          f"{max(r['success'] for r in rushing):.3f}; the others {min(r['success'] for r in other):.3f}-{max(r['success'] for r in other):.3f}")
+    if speeds:
+        print(f"the rushing runs' early collisions: {sum(r['early'] for r in rushing)}, {len(speeds)} with an intrusion speed, "
+              f"{sum(s > 3.5 for s in speeds)} above 3.5 m/s, median {speeds[len(speeds) // 2]:.2f} m/s")
+    with_r = groups.get("prediction, r_pred", [])
+    without = groups.get("prediction, no r_pred", [])
+    a, c = sum(r["rushing"] for r in with_r), sum(r["rushing"] for r in without)
+    print(f"prediction with r_pred {a}/{len(with_r)} against without {c}/{len(without)}: "
+          f"Fisher's exact test p = {fisher_two_sided(a, len(with_r) - a, c, len(without) - c):.4f}")
+    xs, ys = [r["nav_time_s"] for r in runs], [r["success"] for r in runs]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    cov = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
+    pearson = cov / math.sqrt(sum((x - mx) ** 2 for x in xs) * sum((y - my) ** 2 for y in ys))
+    print(f"Pearson r of test success and mean nav time: {pearson:.3f}")
+
+
+if __name__ == "__main__":
+    main()
