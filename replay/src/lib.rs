@@ -244,6 +244,25 @@ pub struct ReplayStore {
     stats: ReplayStats,
 }
 
+/// Every value of `v` finite and within its column's bound, `bounds` repeating along `v` (one
+/// bound: every value's).
+fn within(name: &'static str, v: &[f32], bounds: &[f32]) -> Result<(), Reject> {
+    // One branch-free pass per block or row, so the compiler may vectorise it (an early-exit `any`
+    // cannot be): NaN and ±inf fail `|x| <= bound` too; which one it was is sorted out after.
+    let ok = match bounds {
+        [b] => v.chunks(256).all(|block| block.iter().fold(true, |ok, x| ok & (x.abs() <= *b))),
+        _ => v.chunks(bounds.len()).all(|row| row.iter().zip(bounds).fold(true, |ok, (x, b)| ok & (x.abs() <= *b))),
+    };
+    if ok {
+        return Ok(());
+    }
+    if !v.iter().all(|x| x.is_finite()) {
+        return Err(Reject::NonFinite(name));
+    }
+    let (value, bound) = v.iter().zip(bounds.iter().cycle()).find(|(x, b)| x.abs() > **b).map(|(x, b)| (*x, *b)).unwrap_or_default();
+    Err(Reject::OutOfRange { field: name, value, bound })
+}
+
 /// Finished-episode reports feed the logs and the curves: each must be an episode this env can
 /// have run (a known outcome, a length within [`MAX_EPISODE_FRAMES`], a return, path and
 /// intrusion count that length allows).
@@ -405,42 +424,28 @@ impl ReplayStore {
         let none: &[f32] = &[];
         let boot = |f: fn(&BootstrapObs) -> &[f32]| r.bootstrap.as_ref().map_or(none, f);
         let bd = self.cfg.bounds;
+        let one = std::slice::from_ref;
         // Pedestrian rows column by column: the covariances have a bound of their own.
         let columns = ObsLayout::of_width(d).map_or_else(|| vec![bd.observation; d], |l| l.column_bounds(bd.observation, bd.covariance));
-        for (name, v) in [("spatial", r.spatial.as_slice()), ("bootstrap_spatial", boot(|o| &o.spatial))] {
-            if !v.chunks_exact(d).all(|row| row.iter().zip(&columns).fold(true, |ok, (x, b)| ok & (x.abs() <= *b))) {
-                if !v.iter().all(|x| x.is_finite()) {
-                    return Err(Reject::NonFinite(name));
-                }
-                let (value, bound) = v.iter().zip(columns.iter().cycle()).find(|(x, b)| x.abs() > **b).map(|(x, b)| (*x, *b)).unwrap_or_default();
-                return Err(Reject::OutOfRange { field: name, value, bound });
-            }
-        }
         // Masks, timeouts and visible counts are checked for exact values below.
-        let fields: [(&'static str, &[f32], f32); 12] = [
-            ("robot", &r.robot, bd.observation),
-            ("visible", &r.visible, f32::MAX),
-            ("actions", &r.actions, bd.policy_output),
-            ("log_probs", &r.log_probs, bd.policy_output),
-            ("values", &r.values, bd.value),
-            ("rewards", &r.rewards, bd.reward),
-            ("masks", &r.masks, f32::MAX),
-            ("timeouts", &r.timeouts, f32::MAX),
-            ("next_values", &r.next_values, bd.value),
-            ("hidden", &r.hidden, bd.hidden),
-            ("bootstrap_robot", boot(|o| &o.robot), bd.observation),
-            ("bootstrap_visible", boot(|o| &o.visible), f32::MAX),
+        let fields: [(&'static str, &[f32], &[f32]); 14] = [
+            ("robot", &r.robot, one(&bd.observation)),
+            ("spatial", &r.spatial, &columns),
+            ("visible", &r.visible, one(&f32::MAX)),
+            ("actions", &r.actions, one(&bd.policy_output)),
+            ("log_probs", &r.log_probs, one(&bd.policy_output)),
+            ("values", &r.values, one(&bd.value)),
+            ("rewards", &r.rewards, one(&bd.reward)),
+            ("masks", &r.masks, one(&f32::MAX)),
+            ("timeouts", &r.timeouts, one(&f32::MAX)),
+            ("next_values", &r.next_values, one(&bd.value)),
+            ("hidden", &r.hidden, one(&bd.hidden)),
+            ("bootstrap_robot", boot(|o| &o.robot), one(&bd.observation)),
+            ("bootstrap_spatial", boot(|o| &o.spatial), &columns),
+            ("bootstrap_visible", boot(|o| &o.visible), one(&f32::MAX)),
         ];
-        for (name, v, bound) in fields {
-            // One branch-free pass per block, so the compiler may vectorise it (an early-exit `any`
-            // cannot be): NaN and ±inf fail `|x| <= bound` too; which one it was is sorted out after.
-            if !v.chunks(256).all(|b| b.iter().fold(true, |ok, x| ok & (x.abs() <= bound))) {
-                if !v.iter().all(|x| x.is_finite()) {
-                    return Err(Reject::NonFinite(name));
-                }
-                let value = v.iter().copied().find(|x| x.abs() > bound).unwrap_or_default();
-                return Err(Reject::OutOfRange { field: name, value, bound });
-            }
+        for (name, v, bounds) in fields {
+            within(name, v, bounds)?;
         }
         check_episodes(&r.episodes, &bd)?;
         if r.visible.iter().chain(boot(|o| &o.visible)).any(|&n| n < 1.0 || n > slots as f32 || n.fract() != 0.0) {
