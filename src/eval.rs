@@ -114,6 +114,11 @@ pub struct PlannerArgs {
     /// them with the rows they scored).
     #[arg(long, value_name = "NAME")]
     pub pretrained: Option<String>,
+    /// `--planner policy`: act with each pair of adjacent linears folded into one matrix once
+    /// when the policy loads (as `[actor] fused_linear_pairs`): fewer multiply-adds per decision,
+    /// actions equal up to rounding (ours; off: the authors' computation).
+    #[arg(long)]
+    pub fused_linear_pairs: bool,
     /// The policy, once read: env, predictor, dropout and planner all come from it.
     #[arg(skip)]
     pub loaded: std::sync::OnceLock<Box<TrainedPolicy>>,
@@ -138,6 +143,7 @@ impl PlannerArgs {
             config: None,
             checkpoint: Some(checkpoint.to_path_buf()),
             pretrained: None,
+            fused_linear_pairs: false,
             loaded: Default::default(),
         }
     }
@@ -192,6 +198,7 @@ impl PlannerArgs {
                 "--checkpoint and --pretrained choose the policy of `--planner policy`, not of `--planner {}`",
                 self.planner.name()
             );
+            anyhow::ensure!(!self.fused_linear_pairs, "--fused-linear-pairs changes how `--planner policy` computes, not `--planner {}`", self.planner.name());
             return Ok(None);
         }
         if let Some(p) = self.loaded.get() {
@@ -242,7 +249,7 @@ impl PlannerArgs {
             PlannerArg::GoalSeek => (Box::new(GoalSeek { speed_fraction: self.speed_fraction }), None),
             PlannerArg::Policy => {
                 let policy = self.trained_policy()?.expect("checked by env_config");
-                (Box::new(policy.planner()?), None)
+                (Box::new(policy.planner_with(self.fused_linear_pairs)?), None)
             }
             p => {
                 let variant = p.mpc().expect("the other planners are MPC");

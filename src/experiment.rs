@@ -260,6 +260,7 @@ impl BaselineSpec {
             config: self.config.clone(),
             checkpoint: None,
             pretrained: None,
+            fused_linear_pairs: false,
             loaded: Default::default(),
         };
         args.env_config()?;

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use burn::tensor::Device;
 use crowdnav_dataplane::{ActorLink, Bytes, LatestWeights, Weights, WeightsCheck};
 use crowdnav_env::{EnvConfig, ROBOT_WIDTH, Scenario, StepInfo, TrajectoryPredictor, VecEnv};
-use crowdnav_policy::{ObsBatch, PAD, PolicyConfig, PolicyNet, log_prob_slice, sample};
+use crowdnav_policy::{ActingPolicy, ObsBatch, PAD, PolicyConfig, log_prob_slice, sample};
 use crowdnav_proto::{EpisodeStats, Message, RolloutChunk, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -59,6 +59,10 @@ pub struct ActorSettings {
     /// `crowdnav train` restarts an actor that dies (exits with an error or by a signal) up to
     /// this many times over the run, waiting 1 s, 2 s, 4 s … (at most 30 s) first; 0: never.
     pub restart_limit: u32,
+    /// Act with each pair of adjacent linears folded into one matrix once per weights version
+    /// (`crowdnav_policy::ActingPolicy`): fewer multiply-adds per step, actions (and so the run)
+    /// equal to the unfolded ones up to rounding only. Off by default, as the authors act.
+    pub fused_linear_pairs: bool,
 }
 
 impl Default for ActorSettings {
@@ -73,6 +77,7 @@ impl Default for ActorSettings {
             grpc_token_file: None,
             grpc_ca: None,
             restart_limit: 5,
+            fused_linear_pairs: false,
         }
     }
 }
@@ -130,7 +135,8 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
     tracing::info!("{}: got policy version {first}", a.actor_id);
     let device = Device::flex();
     let mut latest = link.latest();
-    let (mut held, mut model) = load_latest(&latest, &a.policy, &device)?;
+    let fold = a.settings.fused_linear_pairs;
+    let (mut held, mut model) = load_latest(&latest, &a.policy, fold, &device)?;
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
     let b = venv.len();
@@ -197,7 +203,7 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
             }
         }
         if newer(&latest.borrow()) {
-            match load_latest(&latest, &a.policy, &device) {
+            match load_latest(&latest, &a.policy, fold, &device) {
                 Ok(loaded) => {
                     (held, model) = loaded;
                     if held.version <= version {
@@ -233,9 +239,9 @@ fn unless_stopped<T>(rt: &tokio::runtime::Runtime, stopped: &dyn Fn() -> bool, f
 }
 
 /// The newest weights: their identity (blob dropped) and the network built from them.
-fn load_latest(latest: &LatestWeights, cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(Weights, PolicyNet)> {
+fn load_latest(latest: &LatestWeights, cfg: &PolicyConfig, fused_linear_pairs: bool, device: &Device) -> anyhow::Result<(Weights, ActingPolicy)> {
     let w = latest.borrow().clone().ok_or_else(|| anyhow::anyhow!("no weights yet"))?;
-    let model = crowdnav_policy::from_bytes(cfg, &w.blob, device)?;
+    let model = ActingPolicy::new(crowdnav_policy::from_bytes(cfg, &w.blob, device)?, fused_linear_pairs);
     Ok((Weights { blob: Arc::default(), ..w }, model))
 }
 
@@ -259,9 +265,9 @@ struct Chunk {
 }
 
 /// Collects one chunk (spec §6's rollout loop), carrying the GRU state and masks across chunks.
-fn collect_chunk(venv: &mut VecEnv, model: &PolicyNet, device: &Device, h: &mut Vec<f32>, masks: &mut [f32], rng: &mut ChaCha8Rng, steps: usize) -> Chunk {
+fn collect_chunk(venv: &mut VecEnv, model: &ActingPolicy, device: &Device, h: &mut Vec<f32>, masks: &mut [f32], rng: &mut ChaCha8Rng, steps: usize) -> Chunk {
     let b = venv.len();
-    let log_std: Vec<f32> = model.log_std().into_data().try_into_vec::<f32>().expect("f32");
+    let log_std: Vec<f32> = model.net().log_std().into_data().try_into_vec::<f32>().expect("f32");
     let mut c = Chunk {
         steps,
         envs: b,

@@ -18,7 +18,7 @@ pub use config::{DEAD_LAYER_PARAMS, InputFrame, PolicyConfig};
 pub use dist::{entropy, log_prob, log_prob_slice, sample};
 pub use grad::{global_grad_norm, global_grad_norm_clip};
 pub use io::{from_bytes, load_file, save_file, to_bytes};
-pub use net::{ActOutput, GruCell, MultiHeadAttention, PolicyNet, PolicyOutput, ego_frame, goal_relative};
+pub use net::{ActOutput, ActingPolicy, GruCell, MultiHeadAttention, PolicyNet, PolicyOutput, ego_frame, goal_relative};
 pub use obs::{ObsBatch, PAD};
 pub use planner::{PolicyPlanner, TrainedPolicy};
 pub use spec::{Network, PolicySpec, PredictorRef};

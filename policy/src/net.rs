@@ -356,27 +356,93 @@ impl Layout {
     }
 }
 
-/// `second(first(x))` as `x·(W₁W₂) + (b₁W₂ + b₂)`: one `[rows, in] × [in, out]` matmul instead
-/// of two, plus the `in·mid·out` product. Gradients reach all four parameters through it.
-fn linear_pair(first: &Linear, second: &Linear, x: Tensor<2>) -> Tensor<2> {
-    let w2 = second.weight.val();
-    let y = x.matmul(first.weight.val().matmul(w2.clone()));
-    let y = match &first.bias {
-        Some(b) => y + b.val().unsqueeze::<2>().matmul(w2),
-        None => y,
-    };
-    match &second.bias {
-        Some(b) => y + b.val().unsqueeze::<2>(),
-        None => y,
+/// `second(first(x))` as one linear: `x·W + b` with `W = W₁W₂` and `b = b₁W₂ + b₂`, one `[rows,
+/// in] × [in, out]` matmul instead of two once the `in·mid·out` product is paid. Built from the
+/// parameters' values, so gradients reach all four parameters through it.
+#[derive(Clone, Debug)]
+struct FoldedLinear {
+    weight: Tensor<2>,
+    bias: Option<Tensor<1>>,
+}
+
+impl FoldedLinear {
+    fn new(first: &Linear, second: &Linear) -> Self {
+        let w2 = second.weight.val();
+        let out = w2.dims()[1];
+        let carried = first.bias.as_ref().map(|b| b.val().unsqueeze::<2>().matmul(w2.clone()).reshape([out]));
+        let bias = match (carried, &second.bias) {
+            (Some(c), Some(b)) => Some(c + b.val()),
+            (Some(c), None) => Some(c),
+            (None, b) => b.as_ref().map(|b| b.val()),
+        };
+        FoldedLinear { weight: first.weight.val().matmul(w2), bias }
+    }
+
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let y = x.matmul(self.weight.clone());
+        match &self.bias {
+            Some(b) => y + b.clone().unsqueeze::<2>(),
+            None => y,
+        }
+    }
+}
+
+/// The pedestrian layers' four linear pairs (S3 then the MHA in-projection, ×3; the MHA
+/// out-projection then S5), each folded into one [`FoldedLinear`].
+#[derive(Clone, Debug)]
+struct FoldedPairs {
+    query: FoldedLinear,
+    key: FoldedLinear,
+    value: FoldedLinear,
+    output: FoldedLinear,
+}
+
+/// A network for acting only (actors, `eval`), optionally with its linear pairs folded once
+/// when it is built ([`FoldedPairs`]): 4 of the 7 `attn_dim²` multiply-adds per pedestrian row
+/// gone at every step, whatever the batch, where [`PolicyNet::forward_sequence_fused`] pays the
+/// products on every call. It owns its network, so the folded weights cannot fall behind a
+/// training step; outputs equal [`PolicyNet::act`]'s up to rounding.
+#[derive(Clone, Debug)]
+pub struct ActingPolicy {
+    net: PolicyNet,
+    folded: Option<FoldedPairs>,
+}
+
+impl ActingPolicy {
+    pub fn new(net: PolicyNet, fused_linear_pairs: bool) -> Self {
+        let folded = fused_linear_pairs.then(|| {
+            let (pairs, mha) = (&net, &net.multihead_attn);
+            FoldedPairs {
+                query: FoldedLinear::new(&pairs.q_linear, &mha.query),
+                key: FoldedLinear::new(&pairs.k_linear, &mha.key),
+                value: FoldedLinear::new(&pairs.v_linear, &mha.value),
+                output: FoldedLinear::new(&mha.output, &pairs.spatial_linear),
+            }
+        });
+        ActingPolicy { net, folded }
+    }
+
+    pub fn net(&self) -> &PolicyNet {
+        &self.net
+    }
+
+    /// [`PolicyNet::act`], with the folded pairs when built with them.
+    pub fn act(&self, obs: &ObsBatch, h_prev: &[f32], masks: &[f32], device: &Device) -> ActOutput {
+        let features = match &self.folded {
+            Some(pairs) => Features::Folded(pairs),
+            None => Features::Packed,
+        };
+        self.net.act_with(obs, h_prev, masks, device, features)
     }
 }
 
 /// How [`PolicyNet::graph_features`] computes: over the valid rows only, the same with linear
-/// pairs fused, or the authors' way over every slot.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Features {
+/// pairs fused on the call or folded beforehand, or the authors' way over every slot.
+#[derive(Clone, Copy)]
+enum Features<'a> {
     Packed,
     PackedFused,
+    Folded(&'a FoldedPairs),
     Dense,
 }
 
@@ -400,7 +466,7 @@ impl PolicyNet {
 
     /// [`forward_sequence`](Self::forward_sequence) with each pair of linears that has nothing
     /// between them (S3 then the MHA in-projection, ×3; the MHA out-projection then S5) applied
-    /// as one matmul by the product of their weights (`linear_pair`): the same function up
+    /// as one matmul by the product of their weights ([`FoldedLinear`]): the same function up
     /// to rounding, with 4 of the 7 `attn_dim²` multiply-adds per pedestrian row gone. The
     /// products cost `attn_dim³` per call, so this pays on the learner's minibatches (thousands
     /// of rows), not on an actor's step (tens).
@@ -419,12 +485,17 @@ impl PolicyNet {
 
     /// Acting on plain buffers: `h_prev [B·hidden]`, `masks [B]`.
     pub fn act(&self, obs: &ObsBatch, h_prev: &[f32], masks: &[f32], device: &Device) -> ActOutput {
+        self.act_with(obs, h_prev, masks, device, Features::Packed)
+    }
+
+    fn act_with(&self, obs: &ObsBatch, h_prev: &[f32], masks: &[f32], device: &Device, features: Features) -> ActOutput {
         let b = obs.batch;
         assert_eq!(h_prev.len(), b * self.hidden, "h_prev must be [B, hidden]");
         assert_eq!(masks.len(), b, "masks must be [B]");
         let h = tensor2(h_prev.to_vec(), [b, self.hidden], device);
         let m = Tensor::<1>::from_data(TensorData::new(masks.to_vec(), [b]), device);
-        let out = self.forward(obs, h, m);
+        let x = self.graph_features(obs, device, features);
+        let out = self.recurrent_heads(x, h, m);
         let v = |t: TensorData| t.try_into_vec::<f32>().expect("f32 tensor");
         ActOutput { value: v(out.value.into_data()), mean: v(out.mean.into_data()), hidden: v(out.hidden.into_data()) }
     }
@@ -449,7 +520,7 @@ impl PolicyNet {
         let a = self.temporal_edge_layer.forward(r.clone()); // [B, rh]
         let layout = Layout::new(obs, device);
         let (s, d) = (obs.slots, obs.width);
-        let c = if features == Features::Dense {
+        let c = if matches!(features, Features::Dense) {
             let x = tensor2(obs.spatial.clone(), [b * s, d], device);
             let pad = |t: Tensor<2>| {
                 let f = t.dims()[1];
@@ -459,14 +530,14 @@ impl PolicyNet {
                 let f = t.dims()[2];
                 t.reshape([b * s, f])
             };
-            let hum = self.pedestrian_features(x, pad, unpad, &layout, false);
+            let hum = self.pedestrian_features(x, pad, unpad, &layout, features);
             let f = hum.dims()[1];
             let keys = pad(self.spatial_edge_layer.forward(hum.clone())); // [B, S, rh]
             let scores = keys.matmul(a.unsqueeze_dim::<3>(2)).reshape([b, s]); // [B, S]
             self.rh_attention(scores, hum.reshape([b, s, f]), &layout)
         } else {
             let x = tensor2(obs.valid_rows(), [layout.nv, d], device);
-            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout, features == Features::PackedFused);
+            let hum = self.pedestrian_features(x, |t| layout.pad(t), |t| layout.unpad(t), &layout, features);
             let keys = self.spatial_edge_layer.forward(hum.clone()); // [Nv, rh]
             let a_rows = a.select(0, layout.row_env.clone());
             let scores = (keys * a_rows).sum_dim(1); // [Nv, 1]
@@ -477,25 +548,30 @@ impl PolicyNet {
     }
 
     /// Embedding → S3 → MHA → S5 for the rows given (`pad`/`unpad` map rows to and from the
-    /// `[B, S, ·]` attention layout; `fused`: see [`forward_sequence_fused`](Self::forward_sequence_fused)).
-    /// Returns h_i of the same rows.
+    /// `[B, S, ·]` attention layout; fused or folded pairs: see
+    /// [`forward_sequence_fused`](Self::forward_sequence_fused), [`ActingPolicy`]). Returns h_i of
+    /// the same rows.
     fn pedestrian_features(
         &self,
         x: Tensor<2>,
         pad: impl Fn(Tensor<2>) -> Tensor<3>,
         unpad: impl Fn(Tensor<3>) -> Tensor<2>,
         layout: &Layout,
-        fused: bool,
+        features: Features,
     ) -> Tensor<2> {
-        let pair = |first: &Linear, second: &Linear, x: Tensor<2>| if fused { linear_pair(first, second, x) } else { second.forward(first.forward(x)) };
+        let pair = |first: &Linear, second: &Linear, folded: fn(&FoldedPairs) -> &FoldedLinear, x: Tensor<2>| match features {
+            Features::Folded(pairs) => folded(pairs).forward(x),
+            Features::PackedFused => FoldedLinear::new(first, second).forward(x),
+            Features::Packed | Features::Dense => second.forward(first.forward(x)),
+        };
         let e = relu(self.spatial_embed_2.forward(relu(self.spatial_embed_0.forward(x))));
         let mha = &self.multihead_attn;
-        let q = pad(pair(&self.q_linear, &mha.query, e.clone()));
-        let k = pad(pair(&self.k_linear, &mha.key, e.clone()));
-        let v = pad(pair(&self.v_linear, &mha.value, e));
+        let q = pad(pair(&self.q_linear, &mha.query, |p| &p.query, e.clone()));
+        let k = pad(pair(&self.k_linear, &mha.key, |p| &p.key, e.clone()));
+        let v = pad(pair(&self.v_linear, &mha.value, |p| &p.value, e));
         let key_bias = layout.key_bias.clone().reshape([layout.b, 1, 1, layout.s]);
         let z = unpad(mha.attend(q, k, v, key_bias));
-        relu(pair(&mha.output, &self.spatial_linear, z))
+        relu(pair(&mha.output, &self.spatial_linear, |p| &p.output, z))
     }
 
     /// α = softmax(score·scale, masked), c = Σ α_i h_i; `scores [B,S]`, `hum [B,S,F]` → `[B,F]`.

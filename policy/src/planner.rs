@@ -7,7 +7,7 @@ use std::path::Path;
 use burn::tensor::Device;
 use crowdnav_env::{Action, CrowdEnv, Planner, ROBOT_WIDTH};
 
-use crate::net::PolicyNet;
+use crate::net::ActingPolicy;
 use crate::obs::ObsBatch;
 use crate::spec::PolicySpec;
 
@@ -45,8 +45,14 @@ impl TrainedPolicy {
     /// The policy as a deterministic planner, on the CPU. A model whose weights are not finite
     /// (the checkpoint of a poisoned run) is refused here instead of driving into everyone.
     pub fn planner(&self) -> anyhow::Result<PolicyPlanner> {
+        self.planner_with(false)
+    }
+
+    /// [`planner`](Self::planner), with the linear pairs folded once (see [`ActingPolicy`]) when
+    /// `fused_linear_pairs`: fewer multiply-adds per decision, actions equal up to rounding.
+    pub fn planner_with(&self, fused_linear_pairs: bool) -> anyhow::Result<PolicyPlanner> {
         let device = Device::flex();
-        let model = crate::io::from_bytes(&self.spec.network, &self.weights, &device)?;
+        let model = ActingPolicy::new(crate::io::from_bytes(&self.spec.network, &self.weights, &device)?, fused_linear_pairs);
         let (w, hidden) = (self.spec.network.spatial_width, self.spec.network.hidden);
         let probe = ObsBatch::new(vec![0.0; ROBOT_WIDTH], vec![0.0; w], vec![1], 1, w);
         let out = model.act(&probe, &vec![0.0; hidden], &[0.0], &device);
@@ -60,7 +66,7 @@ impl TrainedPolicy {
 }
 
 pub struct PolicyPlanner {
-    model: PolicyNet,
+    model: ActingPolicy,
     device: Device,
     hidden: Vec<f32>,
     mask: f32,

@@ -1,6 +1,7 @@
 //! `crowdnav bench`: throughput measurements printed as tables or JSON.
 
 mod ingest;
+mod policy;
 mod ppo;
 
 use std::path::Path;
@@ -33,6 +34,29 @@ pub enum Command {
     /// each network: seconds per update, GFLOP per update, achieved GFLOP/s, and the machine's
     /// matmul rate at the update's widest shape, so the distance to the floor is one ratio.
     Ppo(PpoArgs),
+    /// Table IV's decision time (the policy's action plus the env step with its predictor, as
+    /// `eval` times it) of an untrained network of the given widths driving a split, with and
+    /// without `--fused-linear-pairs`: the `paper` widths timed without a trained `paper` policy.
+    Policy(PolicyArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PolicyArgs {
+    /// TOML config: its [env] and [run] (predictor, its dropout, input frame, seed of the
+    /// untrained weights), e.g. deploy/configs/quick_uaw_pcg_pred_ego_fast.toml.
+    #[arg(long, value_name = "FILE")]
+    config: std::path::PathBuf,
+    /// The networks to time (repeat the flag): paper, fast [default: both].
+    #[arg(long, value_parser = crowdnav_policy::Network::parse)]
+    network: Vec<crowdnav_policy::Network>,
+    /// Which scenarios to drive.
+    #[arg(long, value_enum, default_value_t = crate::scenarios::SplitArg::Test)]
+    split: crate::scenarios::SplitArg,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
 }
 
 #[derive(clap::Args, Debug)]
@@ -168,7 +192,40 @@ pub fn run(cmd: Command, data: Option<&Path>) -> anyhow::Result<()> {
         Command::Predictor(args) => crate::predictor::run_bench(args.with_data_dir(data)),
         Command::Ingest(args) => bench_ingest(args),
         Command::Ppo(args) => bench_ppo(args),
+        Command::Policy(args) => bench_policy(args, data),
     }
+}
+
+fn bench_policy(a: PolicyArgs, data: Option<&Path>) -> anyhow::Result<()> {
+    let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
+    let reports = networks
+        .into_iter()
+        .map(|network| policy::measure(&policy::PolicyBench { config: &a.config, network, split: a.split, episodes: a.episodes, data }))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    match a.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&reports)?),
+        Format::Table => {
+            let rows: Vec<Vec<String>> = reports
+                .iter()
+                .flat_map(|r| {
+                    r.timings.iter().map(|t| {
+                        vec![
+                            r.network.clone(),
+                            r.predictor.clone(),
+                            if t.fused_linear_pairs { "folded" } else { "apart" }.into(),
+                            t.decisions.to_string(),
+                            format!("{:.3}", t.mean_ms),
+                            format!("{:.3}", t.median_ms),
+                            format!("{:.3}", t.p99_ms),
+                            r.same_outcomes.to_string(),
+                        ]
+                    })
+                })
+                .collect();
+            print_table(&["network", "predictor", "linear pairs", "decisions", "mean ms", "median ms", "p99 ms", "same outcomes"], &rows);
+        }
+    }
+    Ok(())
 }
 
 fn bench_ppo(a: PpoArgs) -> anyhow::Result<()> {

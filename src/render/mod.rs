@@ -347,6 +347,7 @@ mod tests {
             config: None,
             checkpoint: None,
             pretrained: None,
+            fused_linear_pairs: false,
             loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();
@@ -393,6 +394,7 @@ mod tests {
             config: None,
             checkpoint: None,
             pretrained: None,
+            fused_linear_pairs: false,
             loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();

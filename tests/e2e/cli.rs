@@ -120,6 +120,7 @@ fn bad_config_names_the_field_and_the_allowed_values() {
     fails_with(&["eval", "--planner", "goal-seek", "--config", bad.to_str().unwrap()], "learner.stall_warn_s");
     fails_with(&["eval", "--planner", "goal-seek", "--speed-fraction", "3"], "--speed-fraction");
     fails_with(&["eval", "--planner", "teleport"], "invalid value 'teleport'");
+    fails_with(&["eval", "--planner", "goal-seek", "--fused-linear-pairs"], "--fused-linear-pairs changes how `--planner policy` computes");
     std::fs::remove_dir_all(dir).ok();
 }
 
@@ -155,6 +156,19 @@ fn bench_env_prints_json() {
 }
 
 #[test]
+fn bench_policy_times_both_ways_of_acting_and_they_drive_alike() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/configs/quick_uaw_pcg_pred_ego_fast.toml");
+    let b = ok_json(&["bench", "policy", "--config", config, "--network", "fast", "--episodes", "2", "--format", "json"]);
+    let r = &b[0];
+    assert_eq!((r["network"].as_str(), r["observation_width"].as_u64(), r["episodes"].as_u64()), (Some("fast"), Some(42), Some(2)));
+    assert_eq!(r["predictor"], "crowdnav-uaw-pcg");
+    let t = r["timings"].as_array().unwrap();
+    assert_eq!(t.iter().map(|t| t["fused_linear_pairs"].as_bool().unwrap()).collect::<Vec<_>>(), [false, true]);
+    assert!(t.iter().all(|t| t["decisions"].as_u64().unwrap() > 0 && t["mean_ms"].as_f64().unwrap() > 0.0));
+    assert_eq!(r["same_outcomes"], true);
+}
+
+#[test]
 fn every_command_has_help() {
     for args in [
         vec!["--help"],
@@ -170,6 +184,7 @@ fn every_command_has_help() {
         vec!["replay", "--help"],
         vec!["router", "--help"],
         vec!["bench", "ingest", "--help"],
+        vec!["bench", "policy", "--help"],
         vec!["policies", "--help"],
         vec!["experiment", "ship", "--help"],
     ] {

@@ -160,6 +160,26 @@ fn fused_linear_pairs_give_the_same_outputs_and_gradients() {
 }
 
 #[test]
+fn an_acting_policy_with_folded_pairs_acts_as_its_network_does() {
+    let d = dev();
+    let detected = [1usize, 3, 7, 2, 5, 1];
+    for (cfg, width) in [(PolicyConfig::paper(42), 42), (PolicyConfig::fast(14), 14)] {
+        let net = cfg.init(11, &d);
+        let obs = padded_batch(&detected, width, 3).packed();
+        let h = vec2(random_h(detected.len(), 128, 4, &d));
+        let m = [1.0, 0.0, 1.0, 1.0, 0.0, 1.0];
+        let plain = net.act(&obs, &h, &m, &d);
+        assert_eq!(ActingPolicy::new(net.clone(), false).act(&obs, &h, &m, &d), plain, "D = {width}: unfolded acting is the network's own");
+        let folded = ActingPolicy::new(net, true).act(&obs, &h, &m, &d);
+        for (what, x, y) in [("values", &plain.value, &folded.value), ("means", &plain.mean, &folded.mean), ("states", &plain.hidden, &folded.hidden)] {
+            let diff = max_abs_diff(x, y);
+            assert!(diff < 1e-5, "D = {width}: folded {what} differ by {diff}");
+            assert!(x.iter().any(|v| v.abs() > 1e-3), "D = {width}: {what} are all near 0, so the comparison says nothing");
+        }
+    }
+}
+
+#[test]
 fn score_scale_is_fixed_by_config_not_tensor_size() {
     let d = dev();
     assert_eq!(PolicyConfig::paper(42).rh_score_scale(), 7.5);
