@@ -359,9 +359,9 @@ impl Learner {
                 told = true;
                 let queued = self.store.queued_actors();
                 let s = self.status.lock().expect("status lock");
-                let missing: Vec<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).filter(|a| !queued.contains(a)).collect();
+                let missing = s.silent_actors(&queued);
                 tracing::warn!(
-                    "no full batch of version {} for {:.0} s ({} of {} env sequences queued, from {queued:?}); nothing queued from the known actor(s) {missing:?}: stopped or dead?",
+                    "no full batch of version {} for {:.0} s ({} of {} env sequences queued, from {queued:?}); nothing queued from the known actor(s) {missing:?}: stopped, dead, or its chunks refused?",
                     self.counters.version,
                     waiting.elapsed().as_secs_f64(),
                     self.store.envs_waiting(),

@@ -68,6 +68,26 @@ impl StatusSnapshot {
         self.updated_unix_ms = now;
     }
 
+    /// The known actors with nothing in `queued`, each with the refusals of its chunks so far
+    /// (`a1 (refused: 3 out_of_range)`): a sync run waits for them, and an actor whose chunks
+    /// are refused looks, from the queue alone, like a dead one.
+    pub fn silent_actors(&self, queued: &std::collections::BTreeSet<&str>) -> Vec<String> {
+        self.actors
+            .iter()
+            .filter(|a| !queued.contains(a.actor_id.as_str()))
+            .map(|a| {
+                let mut refused: Vec<_> = a.rejected.iter().collect();
+                refused.sort();
+                if refused.is_empty() {
+                    a.actor_id.clone()
+                } else {
+                    let counts: Vec<String> = refused.iter().map(|(kind, n)| format!("{n} {kind}")).collect();
+                    format!("{} (refused: {})", a.actor_id, counts.join(", "))
+                }
+            })
+            .collect()
+    }
+
     /// Copies the replay store's totals.
     pub fn record_replay(&mut self, stats: &ReplayStats) {
         self.queue_depth = stats.queue_depth as u64;
@@ -131,6 +151,22 @@ mod tests {
         assert_eq!(s.actors.len(), 2);
         assert_eq!((s.actors[0].accepted, s.actors[0].policy_version, s.actors[0].version_lag), (1, 4, 2));
         assert_eq!(s.actors[1].rejected.get("duplicate"), Some(&2));
+    }
+
+    #[test]
+    fn a_silent_actor_is_named_with_its_refused_chunks() {
+        let mut s = StatusSnapshot::default();
+        s.record_admission("crowdnav/run/rollouts/a0", &Ok(()));
+        s.record_admission("crowdnav/run/rollouts/a1", &Ok(()));
+        s.record_admission("crowdnav/run/rollouts/a2", &Err(Reject::Unauthenticated));
+        for _ in 0..3 {
+            s.record_admission("crowdnav/run/rollouts/a1", &Err(Reject::OutOfRange { field: "spatial", value: 1e9, bound: 1e6 }));
+        }
+        s.record_admission("crowdnav/run/rollouts/a1", &Err(Reject::Duplicate { got: 1, last: 1 }));
+        let queued = ["a0"].into_iter().collect();
+        assert_eq!(s.silent_actors(&queued), ["a1 (refused: 1 duplicate, 3 out_of_range)", "a2 (refused: 1 unauthenticated)"]);
+        let all = ["a0", "a1", "a2"].into_iter().collect();
+        assert!(s.silent_actors(&all).is_empty());
     }
 
     #[test]
