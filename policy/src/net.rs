@@ -411,12 +411,12 @@ pub struct ActingPolicy {
 impl ActingPolicy {
     pub fn new(net: PolicyNet, fused_linear_pairs: bool) -> Self {
         let folded = fused_linear_pairs.then(|| {
-            let (pairs, mha) = (&net, &net.multihead_attn);
+            let mha = &net.multihead_attn;
             FoldedPairs {
-                query: FoldedLinear::new(&pairs.q_linear, &mha.query),
-                key: FoldedLinear::new(&pairs.k_linear, &mha.key),
-                value: FoldedLinear::new(&pairs.v_linear, &mha.value),
-                output: FoldedLinear::new(&mha.output, &pairs.spatial_linear),
+                query: FoldedLinear::new(&net.q_linear, &mha.query),
+                key: FoldedLinear::new(&net.k_linear, &mha.key),
+                value: FoldedLinear::new(&net.v_linear, &mha.value),
+                output: FoldedLinear::new(&mha.output, &net.spatial_linear),
             }
         });
         ActingPolicy { net, folded }
