@@ -18,10 +18,12 @@ import json
 import math
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget"]
 
 
 def group(experiment: str, run: str) -> str:
+    if experiment == "budget":
+        return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
     if run.startswith("drl-no-pred"):
         return "no prediction"
     if experiment == "table5":
