@@ -29,8 +29,8 @@ pub struct BenchReport {
     pub timeouts: usize,
 }
 
-/// Nearest-rank percentile of sorted values.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// Nearest-rank percentile (`q` in 0–100) of sorted values; NaN when there are none.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }

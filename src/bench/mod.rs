@@ -49,14 +49,8 @@ pub struct PolicyArgs {
     /// The networks to time (repeat the flag): paper, fast [default: both].
     #[arg(long, value_parser = crowdnav_policy::Network::parse)]
     network: Vec<crowdnav_policy::Network>,
-    /// Which scenarios to drive.
-    #[arg(long, value_enum, default_value_t = crate::scenarios::SplitArg::Test)]
-    split: crate::scenarios::SplitArg,
-    /// Stop after this many episodes.
-    #[arg(long)]
-    episodes: Option<usize>,
-    #[arg(long, value_enum, default_value_t)]
-    format: Format,
+    #[command(flatten)]
+    drive: DriveArgs,
 }
 
 #[derive(clap::Args, Debug)]
@@ -89,6 +83,35 @@ pub struct PpoArgs {
     fused_linear_pairs: bool,
     #[arg(long, value_enum, default_value_t)]
     format: Format,
+}
+
+/// Which episodes a planner benchmark drives, and how it prints.
+#[derive(clap::Args, Debug)]
+pub struct DriveArgs {
+    /// Which scenarios to drive.
+    #[arg(long, value_enum, default_value_t = crate::scenarios::SplitArg::Test)]
+    split: crate::scenarios::SplitArg,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+}
+
+/// The first `episodes` (all by default) of `env`'s scenarios driven by `planner`, with a
+/// progress bar.
+fn drive(env: &mut CrowdEnv, planner: &mut dyn Planner, episodes: Option<usize>, what: &'static str) -> Vec<crowdnav_env::EpisodeRecord> {
+    let n = env.scenarios().len().min(episodes.unwrap_or(usize::MAX));
+    let bar = crate::output::progress(n as u64, what);
+    let records = (0..n)
+        .map(|i| {
+            let r = crowdnav_env::run_episode(env, planner, i, |_| {});
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    records
 }
 
 #[derive(clap::Args, Debug)]
@@ -133,14 +156,8 @@ pub struct IngestArgs {
 pub struct MpcArgs {
     #[command(flatten)]
     planner: crate::eval::PlannerArgs,
-    /// Which scenarios to drive.
-    #[arg(long, value_enum, default_value_t = crate::scenarios::SplitArg::Test)]
-    split: crate::scenarios::SplitArg,
-    /// Stop after this many episodes.
-    #[arg(long)]
-    episodes: Option<usize>,
-    #[arg(long, value_enum, default_value_t)]
-    format: Format,
+    #[command(flatten)]
+    drive: DriveArgs,
 }
 
 #[derive(clap::Args, Debug)]
@@ -200,9 +217,9 @@ fn bench_policy(a: PolicyArgs, data: Option<&Path>) -> anyhow::Result<()> {
     let networks = if a.network.is_empty() { vec![crowdnav_policy::Network::Fast, crowdnav_policy::Network::Paper] } else { a.network };
     let reports = networks
         .into_iter()
-        .map(|network| policy::measure(&policy::PolicyBench { config: &a.config, network, split: a.split, episodes: a.episodes, data }))
+        .map(|network| policy::measure(&policy::PolicyBench { config: &a.config, network, split: a.drive.split, episodes: a.drive.episodes, data }))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    match a.format {
+    match a.drive.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&reports)?),
         Format::Table => {
             let rows: Vec<Vec<String>> = reports
@@ -316,22 +333,13 @@ fn bench_ingest(a: IngestArgs) -> anyhow::Result<()> {
 
 fn bench_mpc(args: MpcArgs, data: Option<&Path>) -> anyhow::Result<()> {
     anyhow::ensure!(args.planner.planner.mpc().is_some(), "bench mpc needs an MPC planner (--planner mpc-ed-hard|mpc-ed-soft|mpc-md-hard|mpc-ed-cost)");
-    let crate::eval::Built { mut env, mut planner, mpc } = args.planner.build(data, args.split)?;
+    let crate::eval::Built { mut env, mut planner, mpc } = args.planner.build(data, args.drive.split)?;
     let handle = mpc.expect("MPC planners have a handle");
     handle.clear();
-    let n = env.scenarios().len().min(args.episodes.unwrap_or(usize::MAX));
-    let bar = crate::output::progress(n as u64, "episodes");
-    let records: Vec<_> = (0..n)
-        .map(|i| {
-            let r = crowdnav_env::run_episode(&mut env, planner.as_mut(), i, |_| {});
-            bar.inc(1);
-            r
-        })
-        .collect();
-    bar.finish_and_clear();
+    let records = drive(&mut env, planner.as_mut(), args.drive.episodes, "episodes");
     let predictor = env.predictor().map_or("none".to_string(), |p| p.name().to_string());
     let report = crowdnav_mpc::report(args.planner.planner.name(), &predictor, &handle.episodes(), &records);
-    match args.format {
+    match args.drive.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
         Format::Table => {
             print_table(

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use burn::tensor::Device;
-use crowdnav_env::{EpisodeRecord, Outcome};
+use crowdnav_env::Outcome;
 use crowdnav_policy::{Network, TrainedPolicy};
 use serde::Serialize;
 
@@ -63,26 +63,17 @@ pub fn measure(b: &PolicyBench) -> anyhow::Result<PolicyReport> {
         let args = PlannerArgs { checkpoint: None, fused_linear_pairs: fused, loaded: Box::new(policy.clone()).into(), ..PlannerArgs::policy(Path::new("")) };
         let crate::eval::Built { mut env, mut planner, .. } = args.build(b.data, b.split)?;
         predictor = env.predictor().map_or("none".to_string(), |p| p.name().to_string());
-        let n = env.scenarios().len().min(b.episodes.unwrap_or(usize::MAX));
-        let bar = crate::output::progress(n as u64, if fused { "episodes (folded)" } else { "episodes" });
-        let records: Vec<EpisodeRecord> = (0..n)
-            .map(|i| {
-                let r = crowdnav_env::run_episode(&mut env, planner.as_mut(), i, |_| {});
-                bar.inc(1);
-                r
-            })
-            .collect();
-        bar.finish_and_clear();
+        let records = super::drive(&mut env, planner.as_mut(), b.episodes, if fused { "episodes (folded)" } else { "episodes" });
         let mut ms: Vec<f64> = records.iter().flat_map(|r| r.step_times_s.iter().map(|s| s * 1e3)).collect();
         anyhow::ensure!(!ms.is_empty(), "no decision was timed: the split has no episodes");
         ms.sort_by(f64::total_cmp);
-        let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        let at = |q: f64| crowdnav_mpc::bench::percentile(&ms, q);
         timings.push(Timing {
             fused_linear_pairs: fused,
             decisions: ms.len(),
             mean_ms: ms.iter().sum::<f64>() / ms.len() as f64,
-            median_ms: at(0.5),
-            p99_ms: at(0.99),
+            median_ms: at(50.0),
+            p99_ms: at(99.0),
         });
         outcomes.push(records.iter().map(|r| (r.outcome, r.steps)).collect());
     }
