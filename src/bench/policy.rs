@@ -51,9 +51,9 @@ pub struct PolicyReport {
 pub fn measure(b: &PolicyBench) -> anyhow::Result<PolicyReport> {
     let mut cfg = Config::load(Some(b.config))?;
     cfg.run.network = b.network;
-    let mut env = cfg.env.clone();
-    crate::train::resolve_predictor(&mut env, &cfg.run)?;
-    let spec = cfg.run.policy_spec(&env)?;
+    let mut env_config = cfg.env.clone();
+    crate::train::resolve_predictor(&mut env_config, &cfg.run)?;
+    let spec = cfg.run.policy_spec(&env_config)?;
     let weights = crowdnav_policy::to_bytes(&spec.network.init(cfg.run.seed, &Device::flex()))?;
     let policy = TrainedPolicy { spec, weights, label: format!("untrained {}", b.network.name()) };
     let mut timings = Vec::new();
