@@ -18,12 +18,14 @@ import json
 import math
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty"]
 
 
 def group(experiment: str, run: str) -> str:
     if experiment == "budget":
         return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
+    if experiment == "collision_penalty":
+        return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):
         return "no prediction"
     if experiment == "table5":
@@ -70,6 +72,7 @@ def main() -> None:
                     "success": len(success) / len(rows),
                     "nav_time_s": sum(float(r["nav_time_s"]) for r in success) / len(success),
                     "early": len(early),
+                    "timeouts": sum(r["outcome"] == "timeout" for r in rows),
                     "speeds": speeds,
                     "rushing": len(early) >= args.rushing,
                 }
@@ -77,7 +80,7 @@ def main() -> None:
     for r in runs:
         print(
             f"{r['experiment']:18} {r['run']:28} seed {r['seed']}  test success {r['success']:.3f}  "
-            f"nav time {r['nav_time_s']:5.2f} s  collisions within {args.early_steps} steps {r['early']:2}"
+            f"nav time {r['nav_time_s']:5.2f} s  collisions within {args.early_steps} steps {r['early']:2}  time-outs {r['timeouts']:2}"
             f"{'  rushing' if r['rushing'] else ''}"
         )
     print()
@@ -99,6 +102,14 @@ def main() -> None:
     a, c = sum(r["rushing"] for r in with_r), sum(r["rushing"] for r in without)
     print(f"prediction with r_pred {a}/{len(with_r)} against without {c}/{len(without)}: "
           f"Fisher's exact test p = {fisher_two_sided(a, len(with_r) - a, c, len(without) - c):.4f}")
+    # The authors' UAW-PCG at the paper's collision penalty against the same run at -40.
+    for base_run, dear_run in [("drl-uaw-pcg", "drl-uaw-pcg-col40"), ("drl-uaw-pcg-no-rpred", "drl-uaw-pcg-no-rpred-col40")]:
+        base = [r for r in runs if r["run"] == base_run and r["experiment"] != "collision_penalty"]
+        dear = [r for r in runs if r["run"] == dear_run]
+        if dear:
+            a, c = sum(r["rushing"] for r in base), sum(r["rushing"] for r in dear)
+            print(f"{base_run}: collision -20 rushing {a}/{len(base)} against -40 {c}/{len(dear)}: "
+                  f"Fisher's exact test p = {fisher_two_sided(a, len(base) - a, c, len(dear) - c):.4f}")
     xs, ys = [r["nav_time_s"] for r in runs], [r["success"] for r in runs]
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     cov = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
