@@ -70,7 +70,7 @@ def main() -> None:
                     "seed": json.loads(test.read_text())["seed"],
                     "group": group(experiment, seed_dir.parent.name),
                     "success": len(success) / len(rows),
-                    "nav_time_s": sum(float(r["nav_time_s"]) for r in success) / len(success),
+                    "nav_time_s": sum(float(r["nav_time_s"]) for r in success) / len(success) if success else math.nan,
                     "early": len(early),
                     "timeouts": sum(r["outcome"] == "timeout" for r in rows),
                     "speeds": speeds,
@@ -110,11 +110,13 @@ def main() -> None:
             a, c = sum(r["rushing"] for r in base), sum(r["rushing"] for r in dear)
             print(f"{base_run}: collision -20 rushing {a}/{len(base)} against -40 {c}/{len(dear)}: "
                   f"Fisher's exact test p = {fisher_two_sided(a, len(base) - a, c, len(dear) - c):.4f}")
-    xs, ys = [r["nav_time_s"] for r in runs], [r["success"] for r in runs]
+    # A run without a successful episode has no nav time and stays out of the correlation.
+    timed = [r for r in runs if not math.isnan(r["nav_time_s"])]
+    xs, ys = [r["nav_time_s"] for r in timed], [r["success"] for r in timed]
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     cov = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
     pearson = cov / math.sqrt(sum((x - mx) ** 2 for x in xs) * sum((y - my) ** 2 for y in ys))
-    print(f"Pearson r of test success and mean nav time: {pearson:.3f}")
+    print(f"Pearson r of test success and mean nav time over {len(timed)} seed-runs: {pearson:.3f}")
 
 
 if __name__ == "__main__":
