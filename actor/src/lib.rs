@@ -139,6 +139,9 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
     let (mut held, mut model) = load_latest(&latest, &a.policy, fold, &device)?;
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
+    let reward = a.env.reward.clone();
+    let mut pred_scale = reward.prediction_reward_scale_at(held.version);
+    venv.set_prediction_reward_scale(pred_scale);
     let b = venv.len();
     let hidden = a.policy.hidden;
     let mut h = vec![0.0f32; b * hidden];
@@ -208,6 +211,12 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
                     (held, model) = loaded;
                     if held.version <= version {
                         tracing::info!("{}: new learner incarnation; continuing at its policy version {}", a.actor_id, held.version);
+                    }
+                    let k = reward.prediction_reward_scale_at(held.version);
+                    if k != pred_scale {
+                        tracing::debug!("{}: r_pred factor {k} from policy version {}", a.actor_id, held.version);
+                        venv.set_prediction_reward_scale(k);
+                        pred_scale = k;
                     }
                 }
                 // Never fatal: one bad blob must not stop the actor; it keeps the model it has.

@@ -98,6 +98,28 @@ pub struct RewardConfig {
     /// 0 = the predictions reach the policy's input only), to separate what the predicted inputs
     /// and the prediction reward each do.
     pub prediction_reward_scale: f64,
+    /// Ours, not the paper's: r_pred is off for transitions collected by policy versions below
+    /// this, then rises linearly to `prediction_reward_scale` over `prediction_reward_ramp`
+    /// versions. A seed's mode (waiting for pedestrians or rushing them) is set in its first
+    /// ~200 updates, and r_pred's penalties there push seeds to rush. 0 (default): the paper's
+    /// reward throughout. Applied by the actors, which know the version; an env on its own (eval,
+    /// Python) pays the full factor.
+    pub prediction_reward_warmup: u64,
+    /// Policy versions over which r_pred's factor rises from 0 to `prediction_reward_scale` after
+    /// the warm-up (ours; 0: at once).
+    pub prediction_reward_ramp: u64,
+}
+
+impl RewardConfig {
+    /// The factor on r_pred for transitions collected by policy version `version`: the warm-up
+    /// and ramp schedule of `prediction_reward_warmup` and `prediction_reward_ramp`.
+    pub fn prediction_reward_scale_at(&self, version: u64) -> f64 {
+        let Some(past) = version.checked_sub(self.prediction_reward_warmup) else {
+            return 0.0;
+        };
+        let risen = if self.prediction_reward_ramp == 0 { 1.0 } else { (past as f64 / self.prediction_reward_ramp as f64).min(1.0) };
+        self.prediction_reward_scale * risen
+    }
 }
 
 impl Default for RewardConfig {
@@ -113,6 +135,8 @@ impl Default for RewardConfig {
             backward_penalty: 2.0,
             collision_probability_threshold: 0.1,
             prediction_reward_scale: 1.0,
+            prediction_reward_warmup: 0,
+            prediction_reward_ramp: 0,
         }
     }
 }
@@ -352,5 +376,16 @@ mod tests {
         let mut c = EnvConfig::default();
         c.reward.prediction_reward_scale = -1.0;
         assert_eq!(c.validate().unwrap_err().field, "env.reward.prediction_reward_scale");
+    }
+
+    #[test]
+    fn the_prediction_reward_warms_up_then_ramps_to_its_scale() {
+        let paper = RewardConfig::default();
+        assert_eq!([0, 1, 10_000].map(|v| paper.prediction_reward_scale_at(v)), [1.0; 3]);
+        let c: EnvConfig = toml::from_str("[reward]\nprediction_reward_scale = 0.5\nprediction_reward_warmup = 200\nprediction_reward_ramp = 100").unwrap();
+        let at = |v| c.reward.prediction_reward_scale_at(v);
+        assert_eq!([at(0), at(199), at(200), at(250), at(300), at(5_000)], [0.0, 0.0, 0.0, 0.25, 0.5, 0.5]);
+        let at_once = RewardConfig { prediction_reward_warmup: 200, ..RewardConfig::default() };
+        assert_eq!([at_once.prediction_reward_scale_at(199), at_once.prediction_reward_scale_at(200)], [0.0, 1.0]);
     }
 }

@@ -199,6 +199,9 @@ pub struct CrowdEnv {
     /// Sort scratch: (distance², present-list index).
     order: Vec<(f32, usize)>,
     last: Option<Transition>,
+    /// The factor on r_pred now: `cfg.reward.prediction_reward_scale` unless an actor follows
+    /// the warm-up schedule ([`CrowdEnv::set_prediction_reward_scale`]).
+    pred_reward_scale: f64,
 }
 
 impl CrowdEnv {
@@ -246,6 +249,7 @@ impl CrowdEnv {
             obs,
             order: Vec::with_capacity(cfg.splits.max_pedestrians),
             last: None,
+            pred_reward_scale: cfg.reward.prediction_reward_scale,
             cfg,
         };
         env.begin_reset(0);
@@ -254,6 +258,13 @@ impl CrowdEnv {
 
     pub fn config(&self) -> &EnvConfig {
         &self.cfg
+    }
+
+    /// Sets the factor on r_pred for the transitions to come (an actor following
+    /// `env.reward.prediction_reward_warmup`); `k` must be finite and ≥ 0.
+    pub fn set_prediction_reward_scale(&mut self, k: f64) {
+        assert!(k.is_finite() && k >= 0.0, "r_pred factor {k}: it must be a finite number ≥ 0");
+        self.pred_reward_scale = k;
     }
 
     pub fn scenarios(&self) -> &Arc<Vec<Arc<Scenario>>> {
@@ -480,7 +491,7 @@ impl CrowdEnv {
         self.obs.robot_node = [r.px, r.py, cfg.robot.radius as f32, g[0], g[1], cfg.robot.v_pref as f32, r.theta];
         self.obs.temporal_edges = [r.vx, r.vy];
         let consider_vehicles = cfg.consider_vehicles;
-        let pred_reward = if cfg.prediction == PredictionMode::None { 0.0 } else { cfg.reward.prediction_reward_scale * self.prediction_reward() };
+        let pred_reward = if cfg.prediction == PredictionMode::None { 0.0 } else { self.pred_reward_scale * self.prediction_reward() };
         self.fill_pedestrian_rows();
         if consider_vehicles {
             self.fill_vehicle_rows();
@@ -832,6 +843,11 @@ mod tests {
             close(u.pred_reward, expected, 1e-12);
             close(u.env_reward, t.env_reward, 1e-12);
             assert_eq!(scaled.observation().width, 14);
+            // An actor following the warm-up sets the same factor on an env built with 1.
+            let mut set = CrowdEnv::new(e.config().clone(), world(vec![walking("ped", 1, 0..40, 15.0, 0.0, -2.0, 0.0)]), None).unwrap();
+            set.set_prediction_reward_scale(scale);
+            set.reset(0);
+            close(set.step([0.0, 0.0]).pred_reward, expected, 1e-12);
         }
     }
 

@@ -172,6 +172,12 @@ impl VecEnv {
         self.slots.iter().map(|s| &s.env)
     }
 
+    /// Sets every env's factor on r_pred for the transitions to come
+    /// ([`CrowdEnv::set_prediction_reward_scale`]).
+    pub fn set_prediction_reward_scale(&mut self, k: f64) {
+        self.slots.iter_mut().for_each(|s| s.env.set_prediction_reward_scale(k));
+    }
+
     /// Steps every env with its action; returns one result per env.
     pub fn step(&mut self, actions: &[Action]) -> &[VecStep] {
         assert_eq!(actions.len(), self.slots.len(), "one action per env");
