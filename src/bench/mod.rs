@@ -21,7 +21,8 @@ pub enum Command {
     /// MPC solve time per step over a split (median and p99 in ms), with the given predictions.
     Mpc(MpcArgs),
     /// Env steps per second of the whole local system (actors + predictor + learning) over a short
-    /// `crowdnav train` run, against the arithmetic floor at this machine's measured matmul rate.
+    /// `crowdnav train` run, against the arithmetic floor at this machine's matmul rate measured
+    /// at the update's widest shape (as `bench ppo` measures it).
     Train(TrainBenchArgs),
     /// PCG / UAW-PCG inference time per env step: faithful (one env, every pedestrian every
     /// step), worst case (60 pedestrians) and amortised over a batched training rollout.
@@ -447,7 +448,9 @@ struct TrainReport {
     /// Whole system, after the first update.
     env_steps_per_s: f64,
     update_s_mean: f64,
-    /// This machine's f32 matmul rate (burn flex, 256³), GFLOP/s.
+    /// The update's widest matmul, `[rows, w] × [w, w]` as `[rows, w, w]`.
+    matmul_shape: [usize; 3],
+    /// This machine's f32 matmul rate (burn flex) at `matmul_shape`, GFLOP/s.
     matmul_gflops: f64,
     /// FLOPs per env step: acting (policy forward), prediction (11 LSTM steps per present
     /// pedestrian, if any), PPO (epochs × ≈3 forward passes per sample).
@@ -498,7 +501,8 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     let flops_acting = policy.flops_per_step(&[4]) as f64;
     let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };
     let flops_ppo = cfg.ppo.epochs as f64 * 3.0 * flops_acting;
-    let gflops = ppo::matmul_gflops(256, 256);
+    let shape = ppo::update_matmul_shape(batch * cfg.ppo.steps, cfg.ppo.minibatches, &policy);
+    let gflops = ppo::matmul_gflops(shape[0], shape[1]);
     let floor = gflops * 1e9 / (flops_acting + flops_prediction + flops_ppo);
     let report = TrainReport {
         benchmark: "train",
@@ -510,6 +514,7 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
         updates_timed: timed.len(),
         env_steps_per_s,
         update_s_mean,
+        matmul_shape: shape,
         matmul_gflops: gflops,
         flops_acting,
         flops_prediction,

@@ -88,9 +88,8 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
     let mut sorted = times.clone();
     sorted.sort_by(f64::total_cmp);
     let median = sorted[sorted.len() / 2];
-    let rows = samples.div_ceil(b.ppo.minibatches);
-    let width = b.network.attn_dim.max(b.network.robot_embed).max(b.network.mlp);
-    let rate = matmul_gflops(rows, width);
+    let shape = update_matmul_shape(samples, b.ppo.minibatches, &b.network);
+    let rate = matmul_gflops(shape[0], shape[1]);
     let achieved = flop / median / 1e9;
     Ok(PpoReport {
         network: b.name.clone(),
@@ -100,7 +99,7 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         update_s: times,
         gflop_per_update: flop / 1e9,
         achieved_gflops: achieved,
-        matmul_shape: [rows, width, width],
+        matmul_shape: shape,
         matmul_gflops: rate,
         fraction_of_matmul_rate: achieved / rate,
         burn_features: if cfg!(feature = "simd") { vec!["simd"] } else { Vec::new() },
@@ -109,6 +108,13 @@ pub fn measure(b: &PpoBench) -> anyhow::Result<PpoReport> {
         fused_linear_pairs: b.ppo.fused_linear_pairs,
         first_update: FirstUpdate { policy_loss: first.policy_loss, value_loss: first.value_loss, grad_norm: first.grad_norm },
     })
+}
+
+/// The update's widest matmul, `[rows, w, w]` for `[rows, w] × [w, w]`: a minibatch of the
+/// update's samples through the network's widest layer. Its rate is the floor's.
+pub fn update_matmul_shape(samples: usize, minibatches: usize, network: &PolicyConfig) -> [usize; 3] {
+    let width = network.attn_dim.max(network.robot_embed).max(network.mlp);
+    [samples.div_ceil(minibatches), width, width]
 }
 
 /// burn's (flex) matmul rate at `[rows, w] × [w, w]`, GFLOP/s, best of a few runs.
