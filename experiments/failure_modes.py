@@ -34,6 +34,8 @@ def group(experiment: str, run: str) -> str:
         return "prediction, no r_pred"
     if run.endswith("-rpred-tenth"):
         return "prediction, r_pred x 0.1"
+    if run.endswith("-rpred-warmup"):
+        return "prediction, r_pred from update 200"
     return "prediction, r_pred"
 
 
