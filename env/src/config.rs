@@ -100,10 +100,10 @@ pub struct RewardConfig {
     pub prediction_reward_scale: f64,
     /// Ours, not the paper's: r_pred is off for transitions collected by policy versions below
     /// this, then rises linearly to `prediction_reward_scale` over `prediction_reward_ramp`
-    /// versions. A seed's mode (waiting for pedestrians or rushing them) is set in its first
-    /// ~200 updates, and r_pred's penalties there push seeds to rush. 0 (default): the paper's
-    /// reward throughout. Applied by the actors, which know the version; an env on its own (eval,
-    /// Python) pays the full factor.
+    /// versions: to tell whether r_pred harms only while a seed's mode (waiting for pedestrians
+    /// or rushing them) forms, in its first ~200 updates (README: it harms later too). 0
+    /// (default): the paper's reward throughout. Applied by the actors, which know the version;
+    /// an env on its own (eval, Python) pays the full factor.
     pub prediction_reward_warmup: u64,
     /// Policy versions over which r_pred's factor rises from 0 to `prediction_reward_scale` after
     /// the warm-up (ours; 0: at once).
