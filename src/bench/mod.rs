@@ -457,7 +457,8 @@ struct TrainReport {
     flops_acting: f64,
     flops_prediction: f64,
     flops_ppo: f64,
-    /// env steps/s if every FLOP ran at the matmul rate on one core.
+    /// env steps/s if every FLOP, unfused, ran at `matmul_gflops`: a rough bound, since the
+    /// actors' FLOPs run beside the update and fused linear pairs skip some of `flops_ppo`.
     floor_env_steps_per_s: f64,
     /// measured / floor.
     fraction_of_floor: f64,
@@ -502,7 +503,10 @@ fn bench_train(args: TrainBenchArgs, data: Option<&Path>) -> anyhow::Result<()> 
     let flops_prediction = if env.prediction == crowdnav_env::PredictionMode::Inferred { 11.0 * 0.33e6 * 7.6 } else { 0.0 };
     let flops_ppo = cfg.ppo.epochs as f64 * 3.0 * flops_acting;
     let shape = ppo::update_matmul_shape(batch * cfg.ppo.steps, cfg.ppo.minibatches, &policy);
-    let gflops = ppo::matmul_gflops(shape[0], shape[1]);
+    // Timed from a thread of a pool like the learner's, as `bench ppo` does: from outside a
+    // pool each small matmul pays rayon's hand-over to the global pool's threads (≈ 3× slower).
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(cfg.learner.threads).build()?;
+    let gflops = pool.install(|| ppo::matmul_gflops(shape[0], shape[1]));
     let floor = gflops * 1e9 / (flops_acting + flops_prediction + flops_ppo);
     let report = TrainReport {
         benchmark: "train",
