@@ -139,7 +139,7 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
     let (mut held, mut model) = load_latest(&latest, &a.policy, fold, &device)?;
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
-    let reward = a.env.reward.clone();
+    let reward = &a.env.reward;
     let mut pred_scale = reward.prediction_reward_scale_at(held.version);
     venv.set_prediction_reward_scale(pred_scale);
     let b = venv.len();
