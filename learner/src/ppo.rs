@@ -257,6 +257,16 @@ pub fn losses(
     (policy_loss, value_loss, ratio)
 }
 
+/// The chunks of a batch in a canonical order, not the order they arrived in: the minibatch
+/// shuffle permutes sequence indices and the learner's episode window keeps the last 100, so with
+/// two actors the arrival race would otherwise pick the minibatches and the logged rates, and the
+/// same seed would not give the same run.
+pub fn in_canonical_order(batch: &[Rollout]) -> Vec<&Rollout> {
+    let mut sorted: Vec<&Rollout> = batch.iter().collect();
+    sorted.sort_by(|a, b| (&a.actor_id, a.incarnation, a.sequence).cmp(&(&b.actor_id, b.incarnation, b.sequence)));
+    sorted
+}
+
 /// Losses and diagnostics of one update, averaged over its minibatches.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct UpdateStats {
@@ -351,12 +361,7 @@ impl Ppo {
         let mut seqs: Vec<Sequence> = Vec::new();
         // θ_k without autodiff, for the async pre-pass (built once, only if some chunk lags).
         let proximal_model = batch.iter().any(|r| r.policy_version < j as u64).then(|| self.model.valid());
-        // The chunks in a canonical order, not the order they arrived in: the minibatch shuffle
-        // permutes sequence indices, so with two actors the arrival race would otherwise pick
-        // the minibatches, and the same seed would not give the same run.
-        let mut batch: Vec<&Rollout> = batch.iter().collect();
-        batch.sort_by(|a, b| (&a.actor_id, a.incarnation, a.sequence).cmp(&(&b.actor_id, b.incarnation, b.sequence)));
-        for r in batch {
+        for r in in_canonical_order(batch) {
             let lag = (j as u64).saturating_sub(r.policy_version);
             let proximal = proximal_model.as_ref().filter(|_| lag > 0).map(|m| self.proximal(m, r));
             for e in 0..r.envs {
@@ -724,6 +729,20 @@ mod tests {
         let mut probe = ppo.proximal(&ppo.model.valid(), r);
         probe.logp.append(&mut probe.values);
         probe.logp
+    }
+
+    #[test]
+    fn a_batch_is_taken_in_one_order_whatever_order_its_chunks_arrived_in() {
+        let pc = PolicyConfig::fast(14);
+        let ppo = Ppo::new(PpoConfig::default(), pc.clone(), 3, Device::flex().autodiff());
+        let chunk = |actor: &str, sequence| Rollout { actor_id: actor.into(), ..crate::recorded_chunk(&ppo.model.valid(), &pc, 0, sequence, 1, 2) };
+        let arrived = vec![chunk("actor-1", 7), chunk("actor-0", 8), chunk("actor-0", 7)];
+        let mut reversed = arrived.clone();
+        reversed.reverse();
+        let key = |b: &[Rollout]| in_canonical_order(b).iter().map(|r| (r.actor_id.clone(), r.sequence)).collect::<Vec<_>>();
+        let want = vec![("actor-0".to_string(), 7), ("actor-0".to_string(), 8), ("actor-1".to_string(), 7)];
+        assert_eq!(key(&arrived), want);
+        assert_eq!(key(&reversed), want);
     }
 
     #[test]

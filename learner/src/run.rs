@@ -396,7 +396,7 @@ impl Learner {
         let counters = &mut self.counters;
         counters.version += 1;
         counters.env_steps += batch.iter().map(|b| (b.steps * b.envs) as u64).sum::<u64>();
-        for b in batch {
+        for b in crate::ppo::in_canonical_order(batch) {
             for e in &b.episodes {
                 if self.recent.len() == 100 {
                     self.recent.pop_front();
