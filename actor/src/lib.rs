@@ -140,8 +140,7 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
 
     let mut venv = VecEnv::new(&a.env, a.scenarios.clone(), a.predictor.clone(), a.settings.envs, a.settings.threads, a.seed)?;
     let reward = &a.env.reward;
-    let mut pred_scale = reward.prediction_reward_scale_at(held.version);
-    venv.set_prediction_reward_scale(pred_scale);
+    venv.set_prediction_reward_scale(reward.prediction_reward_scale_at(held.version));
     let b = venv.len();
     let hidden = a.policy.hidden;
     let mut h = vec![0.0f32; b * hidden];
@@ -212,12 +211,7 @@ pub fn collect(a: ActorRun) -> anyhow::Result<()> {
                     if held.version <= version {
                         tracing::info!("{}: new learner incarnation; continuing at its policy version {}", a.actor_id, held.version);
                     }
-                    let k = reward.prediction_reward_scale_at(held.version);
-                    if k != pred_scale {
-                        tracing::debug!("{}: r_pred factor {k} from policy version {}", a.actor_id, held.version);
-                        venv.set_prediction_reward_scale(k);
-                        pred_scale = k;
-                    }
+                    venv.set_prediction_reward_scale(reward.prediction_reward_scale_at(held.version));
                 }
                 // Never fatal: one bad blob must not stop the actor; it keeps the model it has.
                 Err(e) => {
