@@ -139,7 +139,30 @@ fn prints_only(command: &Command) -> bool {
     )
 }
 
+/// Keeps freed heap memory for reuse instead of handing it back to the kernel. The tensor library
+/// allocates and frees buffers of the same few sizes thousands of times per PPO update; with glibc's
+/// defaults (blocks over 128 KiB mmapped, free memory over 128 KiB trimmed) each one comes back as
+/// fresh zero pages and page faults. A value set through glibc's own `MALLOC_*_` variables wins.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    let tunables = [
+        ("MALLOC_MMAP_THRESHOLD_", libc::M_MMAP_THRESHOLD, 64 << 20),
+        ("MALLOC_TRIM_THRESHOLD_", libc::M_TRIM_THRESHOLD, 256 << 20),
+        ("MALLOC_TOP_PAD_", libc::M_TOP_PAD, 16 << 20),
+    ];
+    for (variable, parameter, bytes) in tunables {
+        if std::env::var_os(variable).is_none() {
+            // SAFETY: mallopt only sets allocator tunables, and no other thread runs yet.
+            unsafe {
+                libc::mallopt(parameter, bytes);
+            }
+        }
+    }
+}
+
 fn main() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    keep_freed_memory();
     let cli = Cli::parse();
     #[cfg(unix)]
     if prints_only(&cli.command) {
