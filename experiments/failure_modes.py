@@ -23,6 +23,8 @@ EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_pen
 
 def group(experiment: str, run: str) -> str:
     if experiment == "budget":
+        if run.endswith("-batch2x"):
+            return "2 M in 1 M's updates, prediction, no r_pred"
         return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"

@@ -210,7 +210,18 @@ impl Pretrained {
         };
         match embedded.filter(|_| std::env::var_os("CROWDNAV_PREDICTOR_WEIGHTS").is_none()) {
             Some(bytes) => Params::from_bytes(bytes).with_context(|| format!("compiled-in `{}` weights", self.name())),
-            None => Params::load(&self.path(data_dir)),
+            None => Params::load(&self.path(data_dir)).with_context(|| match self {
+                Pretrained::UawPcg | Pretrained::PcgItsc2023 => format!(
+                    "`{}` is the authors' predictor, read from the data directory's predictor_weights/ ({}), which `crowdnav data fetch` does not \
+                     download (it gets hbs.csv only): point --data or CROWDNAV_DATA_DIR at a directory that has both, or choose a compiled-in \
+                     predictor ({}, {})",
+                    self.name(),
+                    data_dir.display(),
+                    Pretrained::CrowdnavUawPcg.name(),
+                    Pretrained::CrowdnavPcg.name()
+                ),
+                Pretrained::CrowdnavUawPcg | Pretrained::CrowdnavPcg => format!("`{}` weights", self.name()),
+            }),
         }
     }
 }
@@ -248,6 +259,14 @@ mod tests {
     fn tiny() -> Params {
         let v = TENSORS.iter().map(|(_, shape)| (0..shape.iter().product::<usize>()).map(|k| k as f32 * 1e-3).collect()).collect();
         Params::from_vec(v)
+    }
+
+    #[test]
+    fn missing_authors_weights_say_where_they_are_read_from_and_what_else_to_choose() {
+        let empty = std::env::temp_dir().join(format!("crowdnav-no-weights-{}", std::process::id()));
+        let err = format!("{:#}", Pretrained::UawPcg.load(&empty).unwrap_err());
+        assert!(err.contains("predictor_weights/") && err.contains("crowdnav data fetch") && err.contains("crowdnav-uaw-pcg"), "{err}");
+        assert!(err.contains("uawpcg_e175.safetensors"), "the file itself is named: {err}");
     }
 
     #[test]
