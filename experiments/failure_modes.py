@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty"]
 
 
 def group(experiment: str, run: str) -> str:
@@ -26,6 +26,8 @@ def group(experiment: str, run: str) -> str:
         if run.endswith("-batch2x"):
             return "2 M in 1 M's updates, prediction, no r_pred"
         return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
+    if experiment == "danger_penalty":
+        return "speed-dependent danger penalty, prediction, no r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):
