@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use crowdnav_actor::{LinkConfig, Transport};
-use crowdnav_env::{EnvConfig, PredictionMode, Split, TrajectoryPredictor};
+use crowdnav_env::{EnvConfig, PredictionMode, TrajectoryPredictor};
 use crowdnav_policy::{InputFrame, Network, PolicyConfig, PolicySpec, PredictorRef};
 use crowdnav_predictor::{PredictorSpec, Pretrained};
 use serde::{Deserialize, Serialize};
@@ -45,6 +45,10 @@ pub struct RunSettings {
     pub integrity: crowdnav_proto::Integrity,
     /// The policy's input frame: `world` (the authors'), `goal-relative` or `ego` (ours).
     pub robot_input: InputFrame,
+    /// What training episodes are drawn from: `recorded` (the authors': the 195 training
+    /// scenarios) or `recorded-and-mirrored` (ours: each also reflected across its start–goal
+    /// line, 390 scenes).
+    pub training_scenarios: crowdnav_env::TrainingScenarios,
 }
 
 impl RunSettings {
@@ -81,6 +85,7 @@ impl Default for RunSettings {
             hmac_key_file: None,
             integrity: crowdnav_proto::Integrity::Sha256,
             robot_input: InputFrame::World,
+            training_scenarios: crowdnav_env::TrainingScenarios::Recorded,
         }
     }
 }
@@ -361,7 +366,7 @@ pub fn actor(args: ActorArgs, data: Option<&Path>) -> anyhow::Result<()> {
     };
     let predictor = load_predictor(&mut cfg.env, &cfg.run, data)?;
     let set = load_scenarios(data, &cfg.env)?;
-    let scenarios = crowdnav_env::scenario_list(&set, Some(Split::Train));
+    let scenarios = crowdnav_env::training_list(&set, cfg.run.training_scenarios);
     let policy = cfg.run.policy_config(cfg.env.features_per_pedestrian());
     crowdnav_actor::collect(crowdnav_actor::ActorRun {
         actor_id: args.actor_id,

@@ -28,7 +28,7 @@ pub use layout::{COVARIANCE_BOUND, OBSERVATION_BOUND, ObsLayout, ROBOT_WIDTH};
 pub use metrics::{EpisodeRecord, MeanStd, MetricOptions, Outcome, Summary};
 pub use planner::{GoalSeek, HumanDriver, Planner, evaluate, run_episode};
 pub use prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredictor, TruthPredictor};
-pub use scenario::{Scenario, ScenarioSet, Split};
+pub use scenario::{Scenario, ScenarioSet, Split, TrainingScenarios};
 pub use sim::{Action, CrowdEnv, Observation, StepInfo, Transition};
 pub use vec_env::{ScenarioSchedule, VecEnv, VecStep};
 
@@ -42,4 +42,14 @@ pub fn load_scenarios(path: &std::path::Path, cfg: &EnvConfig) -> Result<Scenari
 /// The scenarios of `split` (or all), shared, in ascending id order: what [`CrowdEnv::new`] takes.
 pub fn scenario_list(set: &ScenarioSet, split: Option<Split>) -> Arc<Vec<Arc<Scenario>>> {
     Arc::new(set.scenarios.iter().filter(|s| split.is_none_or(|sp| s.split == sp)).cloned().map(Arc::new).collect())
+}
+
+/// The training split as `which` says: the recorded scenarios in ascending id order, then (with
+/// mirrors) their mirror images in the same order.
+pub fn training_list(set: &ScenarioSet, which: TrainingScenarios) -> Arc<Vec<Arc<Scenario>>> {
+    let recorded = || set.split(Split::Train);
+    Arc::new(match which {
+        TrainingScenarios::Recorded => recorded().cloned().map(Arc::new).collect(),
+        TrainingScenarios::RecordedAndMirrored => recorded().cloned().chain(recorded().map(Scenario::mirrored)).map(Arc::new).collect(),
+    })
 }

@@ -139,6 +139,8 @@ pub struct Scenario {
     pub vehicles: AgentArrays,
     /// The ego position in the last data frame L−1, float32.
     pub goal: [f32; 2],
+    /// A mirror image of the recorded scenario ([`Scenario::mirrored`]), not the recording itself.
+    pub mirrored: bool,
 }
 
 impl Scenario {
@@ -146,6 +148,49 @@ impl Scenario {
     pub fn start(&self) -> [f32; 2] {
         [self.ego[crate::HISTORY - 1][0], self.ego[crate::HISTORY - 1][1]]
     }
+
+    /// The scenario reflected across the line through its start and goal: every track
+    /// (positions and velocities) mirrored, start, goal, timing and presence kept. The same trip
+    /// with the crowd on the other side: a new scene the simulator treats exactly as a recorded
+    /// one (its dynamics, reward and ego-frame inputs have no handedness). A scenario whose goal is
+    /// its start mirrors across the x axis through it.
+    pub fn mirrored(&self) -> Scenario {
+        let [sx, sy] = self.start().map(f64::from);
+        let (dx, dy) = (f64::from(self.goal[0]) - sx, f64::from(self.goal[1]) - sy);
+        let n = dx.hypot(dy);
+        let (ux, uy) = if n > 1e-6 { (dx / n, dy / n) } else { (1.0, 0.0) };
+        // The reflection 2uuᵀ − I, symmetric: [[a, b], [b, c]].
+        let (a, b, c) = (2.0 * ux * ux - 1.0, 2.0 * ux * uy, 2.0 * uy * uy - 1.0);
+        let reflect = |s: &AgentState| {
+            let (px, py) = (f64::from(s[0]) - sx, f64::from(s[1]) - sy);
+            let (vx, vy) = (f64::from(s[2]), f64::from(s[3]));
+            [(sx + a * px + b * py) as f32, (sy + b * px + c * py) as f32, (a * vx + b * vy) as f32, (b * vx + c * vy) as f32, s[4]]
+        };
+        let arrays = |g: &AgentArrays| AgentArrays {
+            state: g.state.iter().zip(&g.mask).map(|(s, &present)| if present { reflect(s) } else { *s }).collect(),
+            ..g.clone()
+        };
+        Scenario {
+            ego: self.ego.iter().map(reflect).collect(),
+            pedestrians: arrays(&self.pedestrians),
+            vehicles: arrays(&self.vehicles),
+            mirrored: !self.mirrored,
+            ..self.clone()
+        }
+    }
+}
+
+/// Which scenarios training episodes are drawn from (`[run] training_scenarios`); validation
+/// and test always use the recorded ones.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainingScenarios {
+    /// The split's recorded scenarios (the authors').
+    #[default]
+    Recorded,
+    /// Each recorded scenario and its mirror image across its start–goal line (ours): twice
+    /// the scenes, against a policy that learns the 195 training scenes by heart.
+    RecordedAndMirrored,
 }
 
 /// Why a scenario index is not used.
@@ -292,7 +337,7 @@ fn build_scenario(
         let p = *ego.last().unwrap();
         ego.push([p[0] + 0.5 * v[0], p[1] + 0.5 * v[1], v[0], v[1], 0.5]);
     }
-    Ok(Scenario { id, split, vehicle_id, length, dataset_frames, ego, pedestrians, vehicles, goal })
+    Ok(Scenario { id, split, vehicle_id, length, dataset_frames, ego, pedestrians, vehicles, goal, mirrored: false })
 }
 
 #[cfg(test)]
@@ -327,6 +372,38 @@ mod tests {
         assert_eq!(s.start(), [5.0, 0.0]);
         // The other car is an ego of its own scenario.
         assert_eq!(list[1].vehicles.ids, vec![1116]);
+    }
+
+    #[test]
+    fn a_mirror_image_keeps_start_goal_and_timing_and_swaps_the_sides_of_the_path() {
+        // The ego drives from (0, 0) towards (4, 4), diagonally; a pedestrian walks across its path.
+        let list = scenarios(&[walking("car", 1116, 0..20, -2.5, -2.5, 1.0, 1.0), walking("ped", 7, 3..20, 2.0, 0.0, -0.5, 0.5)]);
+        let s = &list[0];
+        let m = s.mirrored();
+        assert!(m.mirrored && !s.mirrored);
+        assert_eq!((m.id, m.split, m.length, m.goal), (s.id, s.split, s.length, s.goal));
+        assert_eq!(m.start(), s.start());
+        let side = |p: &AgentState| {
+            let (start, goal) = (s.start(), s.goal);
+            (goal[0] - start[0]) * (p[1] - start[1]) - (goal[1] - start[1]) * (p[0] - start[0])
+        };
+        for f in 0..s.pedestrians.n_frames {
+            assert_eq!(m.pedestrians.present(f, 0), s.pedestrians.present(f, 0), "frame {f}");
+            let (Some(p), Some(q)) = (s.pedestrians.get(f, 0), m.pedestrians.get(f, 0)) else { continue };
+            // Mirrored across y = x here: (x, y) -> (y, x), velocities alike, time unchanged.
+            for (got, want) in q.iter().zip([p[1], p[0], p[3], p[2], p[4]]) {
+                assert!((got - want).abs() < 1e-5, "frame {f}: {q:?} against {p:?}");
+            }
+            assert!((side(q) + side(p)).abs() < 1e-4);
+        }
+        // The ego's own track lies on the line: it is its own mirror image.
+        for (a, b) in s.ego.iter().zip(&m.ego) {
+            assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5), "{a:?} against {b:?}");
+        }
+        // Twice is the identity, up to rounding, and no longer marked.
+        let back = m.mirrored();
+        assert!(!back.mirrored);
+        assert!(back.pedestrians.state.iter().zip(&s.pedestrians.state).all(|(a, b)| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5)));
     }
 
     #[test]

@@ -10,7 +10,7 @@ use common::Table;
 use crowdnav_env::config::DangerPenalty;
 use crowdnav_env::{
     CrowdEnv, EnvConfig, GoalSeek, HumanDriver, MAX_EPISODE_FRAMES, MetricOptions, OBSERVATION_BOUND, Planner, PredictionMode, Split, StepInfo, Summary,
-    evaluate, run_episode, scenario_list,
+    TrainingScenarios, evaluate, run_episode, scenario_list, training_list,
 };
 
 fn human_env(split: Option<Split>) -> CrowdEnv {
@@ -193,6 +193,40 @@ fn goal_seek_reference_rows() {
         assert_eq!(format!("{:.2}", s.timeout_rate), format!("{timeout:.2}"), "{fraction}");
         check_row(&s, success, row);
     }
+}
+
+/// The simulator has no handedness: goal-seek drives every training scenario's mirror image
+/// (`run.training_scenarios = "recorded-and-mirrored"`) to the same end, in as many steps, with
+/// the same path length and return, with ground-truth predictions and their reward on. With the
+/// float64 unicycle: the authors' float32 arc update loses millimetres to cancellation at small
+/// turn rates, differently on each side.
+#[test]
+fn a_mirrored_training_scenario_plays_out_as_its_recording() {
+    let mut cfg = EnvConfig { prediction: PredictionMode::Truth, ..EnvConfig::default() };
+    cfg.fixes.float64_kinematics = true;
+    let list = training_list(&common::scenarios(), TrainingScenarios::RecordedAndMirrored);
+    let n = list.len() / 2;
+    assert_eq!(n, 195);
+    assert!(list[..n].iter().all(|s| !s.mirrored) && list[n..].iter().all(|s| s.mirrored));
+    let mut env = CrowdEnv::new(cfg, list, None).unwrap();
+    let mut planner = GoalSeek { speed_fraction: 0.8 };
+    let mut outcomes = std::collections::HashMap::new();
+    for i in 0..n {
+        let a = run_episode(&mut env, &mut planner, i, |_| {});
+        let b = run_episode(&mut env, &mut planner, n + i, |_| {});
+        let at = format!("scenario {}", a.scenario);
+        assert_eq!(b.scenario, a.scenario, "{at}");
+        assert_eq!((b.outcome, b.steps), (a.outcome, a.steps), "{at}");
+        close(&format!("{at} path length"), b.path_length_m, a.path_length_m, 1e-4, 0.0);
+        // The mirrored tracks are rounded to float32 (≈ 1e-5 m), and the danger penalty's slope
+        // of 40 per metre turns that into ≈ 1e-3 of return in an episode that intrudes.
+        close(&format!("{at} return"), b.episode_reward, a.episode_reward, 2e-3, 0.0);
+        assert_eq!(b.intrusions.len(), a.intrusions.len(), "{at}");
+
+        *outcomes.entry(format!("{:?}", a.outcome)).or_insert(0) += 1;
+    }
+    // Not a vacuous match: the scenes end in more than one way.
+    assert!(outcomes.len() >= 2, "{outcomes:?}");
 }
 
 /// Every reward and observation feature the RL-driven env produces on the data lies within

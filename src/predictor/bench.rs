@@ -162,5 +162,6 @@ pub fn synthetic_scenario(n: usize, m: usize) -> Scenario {
         pedestrians,
         vehicles,
         goal: [100.0, 30.0],
+        mirrored: false,
     }
 }
