@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios"]
 
 
 def group(experiment: str, run: str) -> str:
@@ -28,6 +28,8 @@ def group(experiment: str, run: str) -> str:
         return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
     if experiment == "danger_penalty":
         return "speed-dependent danger penalty, prediction, no r_pred"
+    if experiment == "mirrored_scenarios":
+        return "mirrored training scenarios, prediction, no r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):
@@ -81,6 +83,7 @@ def main() -> None:
                     "timeouts": sum(r["outcome"] == "timeout" for r in rows),
                     "speeds": speeds,
                     "rushing": len(early) >= args.rushing,
+                    "failed": {int(r["scenario"]): r["outcome"] for r in rows if r["outcome"] != "success"},
                 }
             )
     for r in runs:
@@ -116,6 +119,15 @@ def main() -> None:
             a, c = sum(r["rushing"] for r in base), sum(r["rushing"] for r in dear)
             print(f"{base_run}: collision -20 rushing {a}/{len(base)} against -40 {c}/{len(dear)}: "
                   f"Fisher's exact test p = {fisher_two_sided(a, len(base) - a, c, len(dear) - c):.4f}")
+    # Where the other runs fail: a few scenes hold most of their collisions and time-outs.
+    failures = {}
+    for r in other:
+        for scenario, outcome in r["failed"].items():
+            failures.setdefault(scenario, []).append(outcome)
+    ranked = sorted(failures.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+    total = sum(len(v) for v in failures.values())
+    print(f"the {len(other)} other seed-runs' {total} test failures by scenario (failed runs: collisions + time-outs): "
+          + ", ".join(f"{k} {len(v)} ({v.count('collision')} + {v.count('timeout')})" for k, v in ranked[:8]))
     # A run without a successful episode has no nav time and stays out of the correlation.
     timed = [r for r in runs if not math.isnan(r["nav_time_s"])]
     xs, ys = [r["nav_time_s"] for r in timed], [r["success"] for r in timed]
