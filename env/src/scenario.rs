@@ -189,7 +189,7 @@ pub enum TrainingScenarios {
     #[default]
     Recorded,
     /// Each recorded scenario and its mirror image across its start–goal line (ours): twice
-    /// the scenes, against a policy that learns the 195 training scenes by heart.
+    /// the scenes to learn from (measured on the best recipe: no gain on test; README).
     RecordedAndMirrored,
 }
 
@@ -376,7 +376,7 @@ mod tests {
 
     #[test]
     fn a_mirror_image_keeps_start_goal_and_timing_and_swaps_the_sides_of_the_path() {
-        // The ego drives from (0, 0) towards (4, 4), diagonally; a pedestrian walks across its path.
+        // The ego drives from (0, 0) to (7, 7), diagonally; a pedestrian walks across its path.
         let list = scenarios(&[walking("car", 1116, 0..20, -2.5, -2.5, 1.0, 1.0), walking("ped", 7, 3..20, 2.0, 0.0, -0.5, 0.5)]);
         let s = &list[0];
         let m = s.mirrored();
