@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios", "discount"]
 
 
 def group(experiment: str, run: str) -> str:
@@ -30,6 +30,8 @@ def group(experiment: str, run: str) -> str:
         return "speed-dependent danger penalty, prediction, no r_pred"
     if experiment == "mirrored_scenarios":
         return "mirrored training scenarios, prediction, no r_pred"
+    if experiment == "discount":
+        return "discount 0.995, prediction, no r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):

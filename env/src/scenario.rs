@@ -167,15 +167,23 @@ impl Scenario {
             [(sx + a * px + b * py) as f32, (sy + b * px + c * py) as f32, (a * vx + b * vy) as f32, (b * vx + c * vy) as f32, s[4]]
         };
         let arrays = |g: &AgentArrays| AgentArrays {
+            ids: g.ids.clone(),
+            n_frames: g.n_frames,
             state: g.state.iter().zip(&g.mask).map(|(s, &present)| if present { reflect(s) } else { *s }).collect(),
-            ..g.clone()
+            mask: g.mask.clone(),
         };
+        // Every field named: a field added later must say whether it mirrors.
         Scenario {
+            id: self.id,
+            split: self.split,
+            vehicle_id: self.vehicle_id,
+            length: self.length,
+            dataset_frames: self.dataset_frames.clone(),
             ego: self.ego.iter().map(reflect).collect(),
             pedestrians: arrays(&self.pedestrians),
             vehicles: arrays(&self.vehicles),
+            goal: self.goal,
             mirrored: !self.mirrored,
-            ..self.clone()
         }
     }
 }
