@@ -160,6 +160,11 @@ fn keep_freed_memory() {
     }
 }
 
+/// The log filter when CROWDNAV_LOG is unset. zenoh's peer routing warns "Gossip is disabled"
+/// in every session that turns gossip off, which ours do on purpose (peers connect to the
+/// endpoints they are given): that module's one warning says nothing to a user.
+const DEFAULT_LOG: &str = "info,zenoh::net::routing::hat::peer=error";
+
 fn main() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     keep_freed_memory();
@@ -171,7 +176,7 @@ fn main() {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
     }
-    let filter = tracing_subscriber::EnvFilter::try_from_env("CROWDNAV_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("CROWDNAV_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_LOG));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
     let data = cli.data.as_deref();
     let result = match cli.command {
