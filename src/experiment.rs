@@ -312,12 +312,7 @@ fn ship(args: &ShipArgs) -> anyhow::Result<()> {
                 done.push((seed, read_json(&p)?));
             }
         }
-        let key = |v: &serde_json::Value| {
-            let f = |p: &str| v.pointer(p).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
-            (f("/selection/validation/success_rate"), f("/selection/window_mean_success"), -f("/selection/validation/collision_rate"))
-        };
-        // `max_by` keeps the last of equals: iterate seeds high to low so that the lower wins.
-        let Some((seed, record)) = done.iter().rev().max_by(|a, b| key(&a.1).partial_cmp(&key(&b.1)).unwrap_or(std::cmp::Ordering::Equal)) else {
+        let Some((seed, record)) = pick_by_validation(&done) else {
             tracing::warn!("{}: no finished seed, nothing shipped", r.name);
             continue;
         };
@@ -364,6 +359,57 @@ fn ship(args: &ShipArgs) -> anyhow::Result<()> {
     }
     println!("rebuild crowdnav to compile them in (`crowdnav policies` lists what a build ships)");
     Ok(())
+}
+
+/// The seed [`SHIP_RULE`] takes of finished seeds given as (seed, `test.json` record): only the
+/// records' `selection`, chosen on the validation split, decides.
+fn pick_by_validation(seeds: &[(u64, serde_json::Value)]) -> Option<&(u64, serde_json::Value)> {
+    let key = |v: &serde_json::Value| {
+        let f = |p: &str, missing: f64| v.pointer(p).and_then(|x| x.as_f64()).unwrap_or(missing);
+        [
+            f("/selection/validation/success_rate", f64::NEG_INFINITY),
+            f("/selection/window_mean_success", f64::NEG_INFINITY),
+            -f("/selection/validation/collision_rate", f64::INFINITY),
+        ]
+    };
+    seeds.iter().max_by(|a, b| {
+        let (ka, kb) = (key(&a.1), key(&b.1));
+        let by_rates = ka.iter().zip(&kb).map(|(x, y)| x.partial_cmp(y).unwrap_or(std::cmp::Ordering::Equal)).find(|o| o.is_ne());
+        by_rates.unwrap_or(std::cmp::Ordering::Equal).then(b.0.cmp(&a.0))
+    })
+}
+
+/// The report's "one seed in three": the listed seeds in consecutive groups of three, each
+/// group's [`pick_by_validation`]; a group with an unfinished seed is left out.
+fn picks_per_three(listed: &[u64], finished: &[(u64, serde_json::Value)]) -> Vec<PickOfThree> {
+    listed
+        .chunks_exact(3)
+        .filter_map(|group| {
+            let done: Vec<(u64, serde_json::Value)> = finished.iter().filter(|(s, _)| group.contains(s)).cloned().collect();
+            if done.len() < group.len() {
+                return None;
+            }
+            let (seed, record) = pick_by_validation(&done)?;
+            let f = |k: &str| metric(&record["summary"], k, 1.0);
+            Some(PickOfThree {
+                seeds: group.to_vec(),
+                picked: *seed,
+                success: f("/success_rate"),
+                collision: f("/collision_rate"),
+                timeout: f("/timeout_rate"),
+            })
+        })
+        .collect()
+}
+
+/// One group of three seeds and the test row of the seed validation picks from it.
+#[derive(Debug, Serialize)]
+struct PickOfThree {
+    seeds: Vec<u64>,
+    picked: u64,
+    success: f64,
+    collision: f64,
+    timeout: f64,
 }
 
 fn run_all(args: &RunArgs, data: Option<&Path>) -> anyhow::Result<()> {
@@ -630,17 +676,21 @@ fn sample_std(v: &[f64]) -> Option<f64> {
 fn report(e: &Experiment) -> anyhow::Result<()> {
     let results = e.results_dir();
     let mut rows = Vec::new();
+    let mut picks = Vec::new();
     for r in &e.runs {
         let seeds = e.seeds(r);
-        let mut records = Vec::new();
-        for s in seeds {
-            let p = e.seed_results(r, *s).join(TEST_FILE);
+        let mut finished = Vec::new();
+        for &s in seeds {
+            let p = e.seed_results(r, s).join(TEST_FILE);
             if p.is_file() {
-                records.push(read_json(&p)?);
+                finished.push((s, read_json(&p)?));
             }
         }
-        rows.push(row(&r.name, r.label.as_deref().unwrap_or(&r.name), seeds.len(), records, r.paper.clone()));
+        let label = r.label.as_deref().unwrap_or(&r.name);
+        picks.push((label.to_string(), picks_per_three(seeds, &finished)));
+        rows.push(row(&r.name, label, seeds.len(), finished.into_iter().map(|(_, v)| v).collect(), r.paper.clone()));
     }
+    picks.retain(|(_, p)| !p.is_empty());
     for b in &e.baselines {
         let p = results.join(&b.name).join(TEST_FILE);
         let records = if p.is_file() { vec![read_json(&p)?] } else { vec![] };
@@ -650,11 +700,14 @@ fn report(e: &Experiment) -> anyhow::Result<()> {
     std::fs::create_dir_all(&results)?;
     let paths = path_lengths(e, &results)?;
     let mut md = table_md(e, &rows);
+    md += &picks_md(&picks);
     md += &path_length_md(&paths);
     write_atomic(&results.join("table.md"), |f| Ok(f.write_all(md.as_bytes())?))?;
     write_json(
         &results.join("table.json"),
-        &serde_json::json!({ "experiment": e.experiment.name, "selection_rule": validate::SELECTION_RULE, "rows": rows, "path_length": paths }),
+        &serde_json::json!({ "experiment": e.experiment.name, "selection_rule": validate::SELECTION_RULE, "rows": rows,
+            "pick_rule": SHIP_RULE, "picks_per_three": picks.iter().map(|(l, p)| serde_json::json!({ "label": l, "groups": p })).collect::<Vec<_>>(),
+            "path_length": paths }),
     )?;
     let curves = curves(e, &results)?;
     let figure = path_length_png(&paths, &results)?;
@@ -797,6 +850,34 @@ fn table_md(e: &Experiment, rows: &[TableRow]) -> String {
                 f("timeout")
             );
         }
+    }
+    s
+}
+
+fn picks_md(picks: &[(String, Vec<PickOfThree>)]) -> String {
+    if picks.is_empty() {
+        return String::new();
+    }
+    let mut s = format!(
+        "\n## One seed in three, picked by validation\n\nWhat a user gets who trains three seeds and keeps one the way `crowdnav experiment ship` does ({SHIP_RULE}): the listed seeds in consecutive groups of three, groups with an unfinished seed left out, each pick's test row the one it already has (the test split is not evaluated again). Mean ± sample std over groups.\n\n| model | groups | picked seeds | success | collision | time-out |\n|---|---|---|---|---|---|\n"
+    );
+    for (label, groups) in picks {
+        let cell = |f: fn(&PickOfThree) -> f64| {
+            let v: Vec<f64> = groups.iter().map(f).collect();
+            match sample_std(&v) {
+                Some(sd) => format!("{:.3} ± {sd:.3}", mean_of(&v)),
+                None => format!("{:.3}", mean_of(&v)),
+            }
+        };
+        let picked: Vec<String> = groups.iter().map(|g| format!("{} of {:?}", g.picked, g.seeds)).collect();
+        s += &format!(
+            "| {label} | {} | {} | {} | {} | {} |\n",
+            groups.len(),
+            picked.join(", "),
+            cell(|g| g.success),
+            cell(|g| g.collision),
+            cell(|g| g.timeout)
+        );
     }
     s
 }
@@ -960,6 +1041,46 @@ mod tests {
         assert!((r.mean[7].1 - 0.5).abs() < 1e-12, "step time in ms");
         assert!(r.mean[3].1.is_nan(), "a metric a record lacks is missing, not zero");
         assert_eq!(row("m", "M", 3, vec![rec(1, 0.9)], None).std[0].1, None);
+    }
+
+    #[test]
+    fn validation_picks_one_seed_per_group_of_three_and_never_looks_at_test() {
+        let rec = |seed: u64, val: f64, window: f64, val_coll: f64, test: f64| {
+            (
+                seed,
+                serde_json::json!({"seed": seed, "selection": {"validation": {"success_rate": val, "collision_rate": val_coll}, "window_mean_success": window},
+                    "summary": {"success_rate": test, "collision_rate": 1.0 - test, "timeout_rate": 0.0}}),
+            )
+        };
+        let finished = vec![
+            // Group 1: the highest validation wins, whatever its test.
+            rec(1, 0.958, 1.0, 0.0, 1.0),
+            rec(2, 1.0, 0.9, 0.0, 0.7),
+            rec(3, 0.979, 1.0, 0.0, 0.95),
+            // Group 2: tied validation, then the window mean, then fewer validation collisions.
+            rec(4, 1.0, 0.98, 0.0, 0.9),
+            rec(5, 1.0, 0.99, 0.02, 0.8),
+            rec(6, 1.0, 0.99, 0.0, 0.85),
+            // Group 3: all tied: the lowest seed.
+            rec(7, 1.0, 1.0, 0.0, 0.6),
+            rec(8, 1.0, 1.0, 0.0, 0.99),
+            rec(9, 1.0, 1.0, 0.0, 0.98),
+            // Group 4 lacks seed 12.
+            rec(10, 1.0, 1.0, 0.0, 1.0),
+            rec(11, 1.0, 1.0, 0.0, 1.0),
+        ];
+        let listed: Vec<u64> = (1..=13).collect();
+        let picks = picks_per_three(&listed, &finished);
+        assert_eq!(picks.iter().map(|p| p.picked).collect::<Vec<_>>(), vec![2, 6, 7]);
+        assert_eq!(picks[0].seeds, vec![1, 2, 3]);
+        assert_eq!((picks[0].success, picks[1].success, picks[2].success), (0.7, 0.85, 0.6));
+        // The order seeds are listed in does not matter, nor does a missing selection win.
+        let mut shuffled = finished[..3].to_vec();
+        shuffled.reverse();
+        shuffled.push((13, serde_json::json!({"seed": 13, "summary": {"success_rate": 1.0}})));
+        assert_eq!(pick_by_validation(&shuffled).map(|p| p.0), Some(2));
+        let md = picks_md(&[("M".into(), picks)]);
+        assert!(md.contains("| M | 3 | 2 of [1, 2, 3], 6 of [4, 5, 6], 7 of [7, 8, 9] | 0.717 ± 0.126 |"), "{md}");
     }
 
     #[test]
