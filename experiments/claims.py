@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""The Welch's t-tests behind the README's "paper's four claims", from committed results only.
+
+Each comparison takes one test-split rate per seed (results/<experiment>/<run>/seed-<s>/test.json,
+every seed that has one) and tests the difference of the seed means; standard library only:
+
+    python3 experiments/claims.py
+
+Prints, per comparison: mean ± sample std and the seed count of each side, Welch's t, its
+Welch–Satterthwaite degrees of freedom and the two-sided p-value; then the paired t-test of the
+speed-dependent penalty on the seeds both No-pred rows share.
+"""
+
+import json
+import math
+import statistics as st
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+# (label, (experiment, run), (experiment, run), rate)
+COMPARISONS = [
+    ("1: No pred vs PCG (paper's reward)", ("table3", "drl-no-pred"), ("table3", "drl-pcg"), "success_rate"),
+    ("1: GT without r_pred vs No pred", ("prediction_reward", "drl-gt-no-rpred"), ("table3", "drl-no-pred"), "success_rate"),
+    ("1: collisions, No pred vs GT without r_pred", ("table3", "drl-no-pred"), ("prediction_reward", "drl-gt-no-rpred"), "collision_rate"),
+    ("1: UAW-PCG without r_pred vs No pred", ("prediction_reward", "drl-uaw-pcg-no-rpred"), ("table3", "drl-no-pred"), "success_rate"),
+    ("2: UAW-PCG vs PCG, both without r_pred", ("prediction_reward", "drl-uaw-pcg-no-rpred"), ("prediction_reward", "drl-pcg-no-rpred"), "success_rate"),
+    ("3: collisions, No pred vs No pred SD", ("table3", "drl-no-pred"), ("table3", "drl-no-pred-sd"), "collision_rate"),
+    ("discount 0.995 vs 0.99, without r_pred", ("discount", "drl-uaw-pcg-no-rpred-gamma995"), ("prediction_reward", "drl-uaw-pcg-no-rpred"), "success_rate"),
+]
+
+
+def rates(experiment: str, run: str, rate: str) -> dict[int, float]:
+    out = {}
+    for f in sorted((RESULTS / experiment / run).glob("seed-*/test.json")):
+        out[int(f.parent.name.removeprefix("seed-"))] = json.loads(f.read_text())["summary"][rate]
+    return out
+
+
+def betacf(a: float, b: float, x: float) -> float:
+    """Continued fraction of the regularised incomplete beta function (Numerical Recipes)."""
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 300):
+        for aa in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)), -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + aa * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + aa / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 3e-14:
+            break
+    return h
+
+
+def betai(a: float, b: float, x: float) -> float:
+    if x <= 0.0 or x >= 1.0:
+        return max(0.0, min(1.0, x))
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(1.0 - x))
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * betacf(a, b, x) / a
+    return 1.0 - front * betacf(b, a, 1.0 - x) / b
+
+
+def p_two_sided(t: float, dof: float) -> float:
+    return betai(dof / 2.0, 0.5, dof / (dof + t * t))
+
+
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    va, vb = st.variance(a) / len(a), st.variance(b) / len(b)
+    t = (st.mean(a) - st.mean(b)) / math.sqrt(va + vb)
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return t, dof, p_two_sided(t, dof)
+
+
+def side(v: dict[int, float]) -> str:
+    return f"{st.mean(v.values()):.3f} ± {st.stdev(v.values()):.3f} ({len(v)})"
+
+
+def main() -> None:
+    for label, x, y, rate in COMPARISONS:
+        a, b = rates(*x, rate), rates(*y, rate)
+        t, dof, p = welch(list(a.values()), list(b.values()))
+        print(f"{label:45s} {rate:15s} {side(a)} vs {side(b)}: t = {t:.2f}, dof = {dof:.1f}, p = {p:.3f}")
+    nopred, sd = rates("table3", "drl-no-pred", "collision_rate"), rates("table3", "drl-no-pred-sd", "collision_rate")
+    shared = sorted(set(nopred) & set(sd))
+    d = [nopred[s] - sd[s] for s in shared]
+    t = st.mean(d) / (st.stdev(d) / math.sqrt(len(d)))
+    print(f"3: collisions, No pred - No pred SD, paired on seeds {shared[0]}-{shared[-1]}: t = {t:.2f}, dof = {len(d) - 1}, p = {p_two_sided(t, len(d) - 1):.3f}")
+
+
+if __name__ == "__main__":
+    main()
