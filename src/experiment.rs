@@ -39,7 +39,8 @@ pub enum Command {
     ///
     /// Example: crowdnav experiment run experiments/table3.toml --only drl-uaw-pcg --commit
     Run(RunArgs),
-    /// Gather the results into table.md, table.json and curves.png.
+    /// Gather the results into table.md, table.json, curves.png and path_length.png: mean ± std
+    /// over seeds, per-seed rows, and the seed `ship`'s rule picks from each group of three.
     ///
     /// Example: crowdnav experiment report experiments/table3.toml
     Report(ReportArgs),
