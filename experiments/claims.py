@@ -27,6 +27,13 @@ COMPARISONS = [
     ("2: UAW-PCG vs PCG, both without r_pred", ("prediction_reward", "drl-uaw-pcg-no-rpred"), ("prediction_reward", "drl-pcg-no-rpred"), "success_rate"),
     ("3: collisions, No pred vs No pred SD", ("table3", "drl-no-pred"), ("table3", "drl-no-pred-sd"), "collision_rate"),
     ("discount 0.995 vs 0.99, without r_pred", ("discount", "drl-uaw-pcg-no-rpred-gamma995"), ("prediction_reward", "drl-uaw-pcg-no-rpred"), "success_rate"),
+    ("pre-tanh penalty vs none, UAW-PCG with r_pred", ("saturation", "drl-uaw-pcg-l2"), ("table3", "drl-uaw-pcg"), "success_rate"),
+    ("collisions, UAW-PCG with r_pred: none vs penalty", ("table3", "drl-uaw-pcg"), ("saturation", "drl-uaw-pcg-l2"), "collision_rate"),
+    ("1: UAW-PCG with r_pred and penalty vs No pred", ("saturation", "drl-uaw-pcg-l2"), ("table3", "drl-no-pred"), "success_rate"),
+    ("1: with the penalty, UAW-PCG vs No pred", ("saturation", "drl-uaw-pcg-l2"), ("saturation", "drl-no-pred-l2"), "success_rate"),
+    ("1: with the penalty, PCG vs No pred", ("saturation", "drl-pcg-l2"), ("saturation", "drl-no-pred-l2"), "success_rate"),
+    ("2: with the penalty, UAW-PCG vs PCG", ("saturation", "drl-uaw-pcg-l2"), ("saturation", "drl-pcg-l2"), "success_rate"),
+    ("penalty vs none, No pred", ("saturation", "drl-no-pred-l2"), ("table3", "drl-no-pred"), "success_rate"),
 ]
 
 

@@ -4,21 +4,27 @@
 Reads only committed results (results/<experiment>/<run>/seed-<s>/{test.json, test_episodes.csv});
 standard library only:
 
-    python3 experiments/failure_modes.py [--early-steps 10] [--rushing 6]
+    python3 experiments/failure_modes.py [--early-steps 10] [--rushing 6] [--start-speed BIN]
 
 A run *rushes* when at least --rushing of its test episodes end in a collision within the first
 --early-steps steps. Prints one line per seed-run, then the counts per group, Fisher's exact test
 of the prediction runs with r_pred against those without, and the Pearson correlation of test
 success with the mean nav time of the successful test episodes.
+
+With --start-speed BIN (a `crowdnav` binary, `CROWDNAV_DATA_DIR` set), it also evaluates each
+run's chosen policy on the validation split, never test, and compares the mean speed over the
+episodes' first 10 steps (`start_speed_mps`) of the rushing runs with the others': a rushing run
+never learned to slow down at its start.
 """
 
 import argparse
 import csv
 import json
 import math
+import subprocess
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios", "discount"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios", "discount", "saturation"]
 
 
 def group(experiment: str, run: str) -> str:
@@ -32,6 +38,10 @@ def group(experiment: str, run: str) -> str:
         return "mirrored training scenarios, prediction, no r_pred"
     if experiment == "discount":
         return "discount 0.995, prediction, no r_pred"
+    if experiment == "saturation":
+        if run.startswith("drl-no-pred"):
+            return "pre-tanh penalty, no prediction"
+        return f"pre-tanh penalty, prediction, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):
@@ -63,6 +73,7 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=Path("results"))
     ap.add_argument("--early-steps", type=int, default=10)
     ap.add_argument("--rushing", type=int, default=6)
+    ap.add_argument("--start-speed", metavar="BIN", help="a crowdnav binary: also compare the chosen policies' validation start speeds")
     args = ap.parse_args()
 
     runs = []
@@ -86,6 +97,7 @@ def main() -> None:
                     "speeds": speeds,
                     "rushing": len(early) >= args.rushing,
                     "failed": {int(r["scenario"]): r["outcome"] for r in rows if r["outcome"] != "success"},
+                    "policy": seed_dir / "policy",
                 }
             )
     for r in runs:
@@ -137,6 +149,23 @@ def main() -> None:
     cov = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
     pearson = cov / math.sqrt(sum((x - mx) ** 2 for x in xs) * sum((y - my) ** 2 for y in ys))
     print(f"Pearson r of test success and mean nav time over {len(timed)} seed-runs: {pearson:.3f}")
+    if args.start_speed:
+        start_speeds(runs, args.start_speed)
+
+
+def start_speeds(runs: list, binary: str) -> None:
+    """The chosen policies' mean speed over the first 10 steps of the validation episodes."""
+    for r in runs:
+        out = subprocess.run([binary, "eval", "--planner", "policy", "--checkpoint", str(r["policy"]), "--split", "validation", "--format", "json"],
+                             capture_output=True, text=True, check=True).stdout
+        r["start_speed"] = json.loads(out)["start_speed_mps"]["mean"]
+    rushing = sorted(r["start_speed"] for r in runs if r["rushing"])
+    other = sorted(r["start_speed"] for r in runs if not r["rushing"])
+    print(f"validation start speed (m/s): rushing {rushing[0]:.2f}-{rushing[-1]:.2f}, median {rushing[len(rushing) // 2]:.2f}; "
+          f"the others {other[0]:.2f}-{other[-1]:.2f}, median {other[len(other) // 2]:.2f}")
+    for threshold in (3.9, 4.0):
+        print(f"at or above {threshold} m/s: {sum(v >= threshold for v in rushing)} of {len(rushing)} rushing runs, "
+              f"{sum(v >= threshold for v in other)} of {len(other)} others")
 
 
 if __name__ == "__main__":

@@ -382,13 +382,13 @@ pub fn print_summary(s: &Summary) {
 
 pub(crate) fn write_episodes_csv(path: &Path, records: &[EpisodeRecord], dt: f64, opts: MetricOptions) -> anyhow::Result<()> {
     let mut out = String::from(
-        "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward\n",
+        "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward,start_speed_mps\n",
     );
     for r in records {
         let min = r.min_intrusion();
         let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
         out += &format!(
-            "{},{},{},{:.6},{:.6},{},{:.6},{},{},{:.6}\n",
+            "{},{},{},{:.6},{:.6},{},{:.6},{},{},{:.6},{:.6}\n",
             r.scenario,
             r.outcome.name(),
             r.steps,
@@ -399,6 +399,7 @@ pub(crate) fn write_episodes_csv(path: &Path, records: &[EpisodeRecord], dt: f64
             opt(min.map(|m| m.dmin)),
             opt(min.map(|m| m.speed)),
             r.episode_reward,
+            r.start_speed_mps(dt),
         );
     }
     let mut f = std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;

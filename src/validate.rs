@@ -48,6 +48,10 @@ pub struct Row {
     /// Mean over successful episodes: none without one.
     pub nav_time_s: Option<f64>,
     pub intrusion_ratio_pct: Option<f64>,
+    /// Mean over all episodes of the speed over their first 10 steps, m/s: near v_max (4.17)
+    /// in a run that rushes (README, "How the runs fail"). None in rows written before it.
+    #[serde(default)]
+    pub start_speed_mps: Option<f64>,
 }
 
 /// How `select` picks one checkpoint of a run, in words (the README and every selection record
@@ -125,6 +129,7 @@ pub fn validate_run(run_dir: &Path, split: SplitArg, pick: impl Fn(usize, usize)
             timeout_rate: s.timeout_rate,
             nav_time_s: Some(s.nav_time_s.mean).filter(|v| v.is_finite()),
             intrusion_ratio_pct: Some(s.intrusion_ratio_pct.mean).filter(|v| v.is_finite()),
+            start_speed_mps: Some(s.start_speed_mps.mean).filter(|v| v.is_finite()),
         };
         let line = serde_json::to_string(&row)?;
         let path = run_dir.join(FILE);
@@ -181,6 +186,7 @@ mod tests {
             timeout_rate: 1.0 - success - collision,
             nav_time_s: None,
             intrusion_ratio_pct: None,
+            start_speed_mps: None,
         }
     }
 

@@ -46,6 +46,11 @@ pub struct Intrusion {
     pub speed: f64,
 }
 
+/// The steps whose mean speed an episode's `start_speed_mps` is: the first 5 s at the paper's
+/// 0.5 s step. A policy that never learned to slow down for the pedestrians near its start
+/// drives these at v_max (README, "How the runs fail").
+pub const START_STEPS: usize = 10;
+
 /// Everything the metrics need about one finished episode.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpisodeRecord {
@@ -54,6 +59,8 @@ pub struct EpisodeRecord {
     /// `step()` calls until the episode ended.
     pub steps: usize,
     pub path_length_m: f64,
+    /// The path length over the first [`START_STEPS`] steps (all of them in a shorter episode).
+    pub start_path_m: f64,
     pub intrusions: Vec<Intrusion>,
     pub episode_reward: f64,
     /// Wall time of each decision + env step, s.
@@ -65,6 +72,11 @@ impl EpisodeRecord {
     /// step). With `fix_off_by_one` it is `steps·dt`.
     pub fn nav_time_s(&self, dt: f64, fix_off_by_one: bool) -> f64 {
         if fix_off_by_one { self.steps as f64 * dt } else { (self.steps as f64 - 1.0) * dt }
+    }
+
+    /// The mean speed over the first [`START_STEPS`] steps (fewer in a shorter episode), m/s.
+    pub fn start_speed_mps(&self, dt: f64) -> f64 {
+        self.start_path_m / (self.steps.min(START_STEPS) as f64 * dt)
     }
 
     pub fn intrusion_ratio_pct(&self) -> f64 {
@@ -84,6 +96,7 @@ pub struct EpisodeTracker {
     last_pos: [f32; 2],
     steps: usize,
     path: f64,
+    start_path: f64,
     reward: f64,
     intrusions: Vec<Intrusion>,
     step_times: Vec<f64>,
@@ -92,7 +105,7 @@ pub struct EpisodeTracker {
 impl EpisodeTracker {
     /// Starts at the AV's reset position (`robot_node[0..2]`).
     pub fn new(scenario: usize, start: [f32; 2]) -> EpisodeTracker {
-        EpisodeTracker { scenario, last_pos: start, steps: 0, path: 0.0, reward: 0.0, intrusions: Vec::new(), step_times: Vec::new() }
+        EpisodeTracker { scenario, last_pos: start, steps: 0, path: 0.0, start_path: 0.0, reward: 0.0, intrusions: Vec::new(), step_times: Vec::new() }
     }
 
     /// Records a step that left the AV at `pos`; returns the record when the episode is over.
@@ -102,6 +115,9 @@ impl EpisodeTracker {
         let (dx, dy) = (pos[0] - self.last_pos[0], pos[1] - self.last_pos[1]);
         self.path += (dx * dx + dy * dy).sqrt() as f64;
         self.last_pos = pos;
+        if self.steps <= START_STEPS {
+            self.start_path = self.path;
+        }
         self.reward += t.reward;
         self.step_times.push(step_time_s);
         if let StepInfo::Danger { dmin, speed } = t.info {
@@ -113,6 +129,7 @@ impl EpisodeTracker {
             outcome,
             steps: self.steps,
             path_length_m: self.path,
+            start_path_m: self.start_path,
             intrusions: std::mem::take(&mut self.intrusions),
             episode_reward: self.reward,
             step_times_s: std::mem::take(&mut self.step_times),
@@ -170,6 +187,8 @@ pub struct Summary {
     pub intrusion_ratio_pct: MeanStd,
     pub intrusion_min_dist_m: MeanStd,
     pub intrusion_speed_mps: MeanStd,
+    /// Over all episodes: [`EpisodeRecord::start_speed_mps`] (ours; not in the paper).
+    pub start_speed_mps: MeanStd,
     pub step_compute_time_s: MeanStd,
     pub collision_cases: Vec<usize>,
     pub timeout_cases: Vec<usize>,
@@ -206,6 +225,7 @@ impl Summary {
             intrusion_ratio_pct: MeanStd::of(episodes.iter().map(EpisodeRecord::intrusion_ratio_pct)),
             intrusion_min_dist_m: MeanStd::of(intrusions.iter().map(|i| i.dmin)),
             intrusion_speed_mps: MeanStd::of(intrusions.iter().map(|i| i.speed)),
+            start_speed_mps: MeanStd::of(episodes.iter().map(|e| e.start_speed_mps(dt))),
             step_compute_time_s: MeanStd::of(episodes.iter().flat_map(|e| e.step_times_s.iter().copied())),
             collision_cases: cases(Outcome::Collision),
             timeout_cases: cases(Outcome::Timeout),
@@ -224,6 +244,7 @@ mod tests {
             outcome,
             steps,
             path_length_m: steps as f64,
+            start_path_m: steps.min(START_STEPS) as f64,
             intrusions: dmins.iter().map(|&d| Intrusion { dmin: d, speed: 2.0 * d }).collect(),
             episode_reward: 0.0,
             step_times_s: vec![0.001; steps],
@@ -252,6 +273,8 @@ mod tests {
         // nav time over successes only, one step short
         assert_eq!(s.nav_time_s.mean, (4.5 + 9.5) / 2.0);
         assert_eq!(s.path_length_m.mean, 15.0);
+        // 1 m per 0.5 s step over the first 10 steps (4 in the short episode): 2 m/s each
+        assert_eq!(s.start_speed_mps.mean, 2.0);
         // intrusion ratio over all episodes
         assert_eq!(s.intrusion_ratio_pct.mean, (20.0 + 0.0 + 25.0 + 0.0) / 4.0);
         // pooled over all danger steps, not per-episode minima

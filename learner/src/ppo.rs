@@ -73,6 +73,13 @@ pub struct PpoConfig {
     /// (`PolicyNet::forward_sequence_fused`), the same function up to rounding with 4 of the 7
     /// `attn_dim²` multiply-adds per pedestrian row gone. The actors act with the separate layers.
     pub fused_linear_pairs: bool,
+    /// Ours (0 = the authors' loss): adds this times the mean of z² to the loss, z = the action
+    /// mean before its tanh. The env clips sampled speeds at v_max, so early on, when faster is
+    /// better, samples above the mean keep pushing z up; once |z| > 3 the tanh passes under 1 %
+    /// of the gradient back, and a policy that drives at full speed from the first step can no
+    /// longer learn to slow down for the pedestrians near its start (README, "How the runs
+    /// fail"). The penalty pulls z back where the gradient reaches it.
+    pub mean_preactivation_l2: f32,
 }
 
 /// Which advantage the surrogate of a lagged chunk uses (both give V-trace value targets v_t).
@@ -114,6 +121,7 @@ impl Default for PpoConfig {
             reward_scale: 1.0,
             shards: 1,
             fused_linear_pairs: false,
+            mean_preactivation_l2: 0.0,
         }
     }
 }
@@ -140,6 +148,9 @@ impl PpoConfig {
         }
         if !(self.reward_scale > 0.0 && self.reward_scale.is_finite()) {
             return bad("reward_scale", format!("{}, must be a positive number", self.reward_scale));
+        }
+        if !(self.mean_preactivation_l2 >= 0.0 && self.mean_preactivation_l2.is_finite()) {
+            return bad("mean_preactivation_l2", format!("{}, must be a finite number ≥ 0", self.mean_preactivation_l2));
         }
         if !self.log_std_init.is_finite() {
             return bad("log_std_init", format!("{}, must be a finite number", self.log_std_init));
@@ -288,6 +299,9 @@ pub struct UpdateStats {
     /// Minibatches whose loss or gradient norm was not finite: their step was skipped, so
     /// neither the weights nor Adam's moments saw them (the losses above average the others).
     pub skipped_minibatches: usize,
+    /// The fraction of samples whose speed mean μ₀ has |z₀| > 3 before its tanh, where tanh′
+    /// passes under 1 % of the gradient back (`mean_preactivation_l2`).
+    pub speed_saturated_fraction: f64,
 }
 
 /// One env sequence of a batch, with what its loss needs.
@@ -423,6 +437,7 @@ impl Ppo {
                 stats.grad_norm += s.grad_norm;
                 stats.clip_fraction += s.clip_fraction;
                 stats.approx_kl += s.approx_kl;
+                stats.speed_saturated_fraction += s.speed_saturated_fraction;
                 n_mb += 1;
             }
         }
@@ -433,6 +448,7 @@ impl Ppo {
         stats.grad_norm /= n;
         stats.clip_fraction /= n;
         stats.approx_kl /= n;
+        stats.speed_saturated_fraction /= n;
         stats
     }
 
@@ -471,7 +487,8 @@ impl Ppo {
     }
 
     /// One gradient step on G whole sequences: re-run the network over T steps from the stored
-    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8), its gradient summed
+    /// GRU state, then L = value_coef·L_V + L_π − entropy_coef·H (spec §8), plus
+    /// mean_preactivation_l2·mean(z²) (ours), its gradient summed
     /// over `shards` groups of sequences. None, and no step, when the loss or the gradient norm
     /// is not finite: finite but extreme inputs (a reward of 3e38 passes every finiteness check)
     /// must not turn the weights into NaN.
@@ -491,6 +508,7 @@ impl Ppo {
         let mut sum = GradientsAccumulator::<PolicyNet>::new();
         let mut step = UpdateStats { lr, samples: rows, ..Default::default() };
         let (mut total, mut ratios, mut old_logp, mut new_logp) = (0.0, Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows));
+        let mut saturated = 0;
         for o in outcomes {
             sum.accumulate(&self.model, o.grads);
             total += o.total;
@@ -500,6 +518,7 @@ impl Ppo {
             ratios.extend(o.ratios);
             old_logp.extend(o.old_logp);
             new_logp.extend(o.new_logp);
+            saturated += o.saturated;
         }
         let mut grads = sum.grads();
         let grad_norm = global_grad_norm_clip(&self.model, &mut grads, cfg.max_grad_norm);
@@ -511,6 +530,7 @@ impl Ppo {
         step.grad_norm = grad_norm as f64;
         step.clip_fraction = ratios.iter().filter(|r| (**r - 1.0).abs() > cfg.clip).count() as f64 / rows as f64;
         step.approx_kl = old_logp.iter().zip(&new_logp).map(|(o, n)| (o - n) as f64).sum::<f64>() / rows as f64;
+        step.speed_saturated_fraction = saturated as f64 / rows as f64;
         Some(step)
     }
 }
@@ -526,6 +546,8 @@ struct ShardOutcome {
     ratios: Vec<f32>,
     old_logp: Vec<f32>,
     new_logp: Vec<f32>,
+    /// Rows whose speed mean has |z₀| > 3.
+    saturated: usize,
 }
 
 /// Forward and backward of `share · L` over the sequences of `group` on `model`.
@@ -567,10 +589,16 @@ fn shard_gradients(model: &PolicyNet, cfg: &PpoConfig, policy_cfg: &PolicyConfig
     let h0 = Tensor::<2>::from_data(TensorData::new(h0, [g, hidden]), dev);
     let out = if cfg.fused_linear_pairs { model.forward_sequence_fused(&obs, h0, t1(masks)) } else { model.forward_sequence(&obs, h0, t1(masks)) };
     let logp = log_prob(Tensor::<2>::from_data(TensorData::new(actions, [rows, 2]), dev), out.mean, model.log_std());
+    let z = out.mean_preactivation;
+    let saturated = z.clone().narrow(1, 0, 1).into_data().try_into_vec::<f32>().expect("f32").iter().filter(|z| z.abs() > 3.0).count();
 
     let (policy_loss, value_loss, ratio) = losses(cfg, logp.clone(), t1(old_logp.clone()), t1(adv), out.value, t1(old_v), t1(ret), weights.map(t1));
     let entropy = crowdnav_policy::entropy(model.log_std());
-    let loss = (value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef)).mul_scalar(share);
+    let mut loss = value_loss.clone().mul_scalar(cfg.value_coef) + policy_loss.clone() - entropy.clone().mul_scalar(cfg.entropy_coef);
+    if cfg.mean_preactivation_l2 > 0.0 {
+        loss = loss + z.square().mean().mul_scalar(cfg.mean_preactivation_l2);
+    }
+    let loss = loss.mul_scalar(share);
 
     let scalar = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().expect("f32")[0] as f64;
     let weighted = |t: Tensor<1>| scalar(t) * share as f64;
@@ -585,6 +613,7 @@ fn shard_gradients(model: &PolicyNet, cfg: &PpoConfig, policy_cfg: &PolicyConfig
         ratios: ratio.into_data().try_into_vec::<f32>().expect("f32"),
         old_logp,
         new_logp: logp.into_data().try_into_vec::<f32>().expect("f32"),
+        saturated,
     }
 }
 
@@ -821,6 +850,30 @@ mod tests {
         let mut unscaled = Ppo::new(PpoConfig::default(), pc.clone(), 11, Device::flex().autodiff());
         assert_ne!(unscaled.update(&batch, 5).value_loss, a.value_loss);
         assert!(PpoConfig { reward_scale: 0.0, ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn the_mean_preactivation_penalty_brings_a_saturated_speed_mean_back() {
+        // A network whose speed mean sits deep in the tanh's flat tail (z₀ ≈ 8 on every row):
+        // the policy gradient barely reaches it, the penalty does.
+        let pc = PolicyConfig::fast(14);
+        let dev = Device::flex().autodiff();
+        let saturated = || {
+            let mut net = pc.init(3, &dev);
+            net.fc_mean.bias = Some(burn::module::Param::from_tensor(Tensor::<1>::from_data(TensorData::new(vec![8.0f32, 0.0], [2]), &dev)));
+            net
+        };
+        let cfg = |l2: f32| PpoConfig { lr: 0.05, linear_lr_decay: false, mean_preactivation_l2: l2, ..PpoConfig::default() };
+        let batch: Vec<Rollout> = (0..2).map(|i| crate::recorded_chunk(&saturated().valid(), &pc, 0, i, 3, 4)).collect();
+        let train = |l2: f32| {
+            let mut ppo = Ppo::with_model(cfg(l2), pc.clone(), saturated(), 3, dev.clone());
+            (0..6).map(|j| ppo.update(&batch, j).speed_saturated_fraction).collect::<Vec<f64>>()
+        };
+        let (plain, penalised) = (train(0.0), train(1.0));
+        assert_eq!(plain[0], 1.0, "every row starts saturated: {plain:?}");
+        assert!(plain[5] > 0.9, "without the penalty the mean stays saturated: {plain:?} against {penalised:?}");
+        assert!(penalised[5] < 0.1, "with it the mean comes back: {penalised:?}");
+        assert!(PpoConfig { mean_preactivation_l2: -1.0, ..PpoConfig::default() }.validate().is_err());
     }
 
     #[test]

@@ -191,6 +191,9 @@ pub struct PolicyOutput {
     pub value: Tensor<1>,
     /// μ = tanh(M1(f_a)), `[rows, 2]`.
     pub mean: Tensor<2>,
+    /// z = M1(f_a), μ before the tanh, `[rows, 2]`: where |z| is large, tanh′(z) lets almost no
+    /// gradient through to μ (`ppo.mean_preactivation_l2`).
+    pub mean_preactivation: Tensor<2>,
     /// The GRU state after the last step, `[B, hidden]`.
     pub hidden: Tensor<2>,
 }
@@ -602,7 +605,8 @@ impl PolicyNet {
         let f_a = self.actor_2.forward(self.actor_0.forward(o.clone()).tanh()).tanh();
         let f_c = self.critic_2.forward(self.critic_0.forward(o).tanh()).tanh();
         let value = self.critic_linear.forward(f_c).reshape([rows]);
-        let mean = self.fc_mean.forward(f_a).tanh();
-        PolicyOutput { value, mean, hidden: h }
+        let mean_preactivation = self.fc_mean.forward(f_a);
+        let mean = mean_preactivation.clone().tanh();
+        PolicyOutput { value, mean, mean_preactivation, hidden: h }
     }
 }

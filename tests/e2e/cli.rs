@@ -75,7 +75,7 @@ fn eval_human_driver_prints_the_published_row_and_the_episodes_csv() {
     let mut lines = text.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward"
+        "scenario,outcome,steps,nav_time_s,path_length_m,intrusion_steps,intrusion_ratio_pct,min_intrusion_dist_m,speed_at_min_intrusion_mps,episode_reward,start_speed_mps"
     );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 58);
@@ -85,6 +85,11 @@ fn eval_human_driver_prints_the_published_row_and_the_episodes_csv() {
     // Scenario 248 has one intrusion step in 28: 3.57 %.
     assert_eq!(rows[0][5], "1");
     assert!(rows[0][6].starts_with("3.57"));
+    // The last column's mean is the summary's start speed: the driver's first 5 s.
+    let start: Vec<f64> = rows.iter().map(|r| r[10].parse().unwrap()).collect();
+    let mean = start.iter().sum::<f64>() / 58.0;
+    assert!((mean - s["start_speed_mps"]["mean"].as_f64().unwrap()).abs() < 1e-5, "{mean} against {}", s["start_speed_mps"]);
+    assert!(start.iter().all(|&v| v > 0.0 && v < 10.0), "{start:?}");
     std::fs::remove_dir_all(dir).ok();
 }
 
