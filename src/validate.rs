@@ -48,8 +48,9 @@ pub struct Row {
     /// Mean over successful episodes: none without one.
     pub nav_time_s: Option<f64>,
     pub intrusion_ratio_pct: Option<f64>,
-    /// Mean over all episodes of the speed over their first 10 steps, m/s: near v_max (4.17)
-    /// in a run that rushes (README, "How the runs fail"). None in rows written before it.
+    /// Mean over all episodes of [`crowdnav_env::EpisodeRecord::start_speed_mps`], m/s: near
+    /// v_max (4.17) in a run that rushes (README, "How the runs fail"). None in rows written
+    /// before it.
     #[serde(default)]
     pub start_speed_mps: Option<f64>,
 }
