@@ -183,6 +183,12 @@ pub struct EnvConfig {
     pub consider_vehicles: bool,
     /// Replay the logged ego vehicle instead of applying actions (`robot.human_driver`).
     pub human_driver: bool,
+    /// Ours (0 = the authors'): the probability that a training episode ([`crate::VecEnv`]) starts
+    /// with the AV turned to a heading drawn uniformly from [−π, π), its speed kept along it.
+    /// The reset heading is the data's velocity direction, noise for an ego at rest: two test
+    /// scenes (304, 307) start facing away from the goal, no training scene does. Evaluation
+    /// ([`crate::CrowdEnv::reset`]) never turns the AV.
+    pub random_start_heading: f64,
     pub robot: RobotConfig,
     pub reward: RewardConfig,
     pub splits: SplitConfig,
@@ -202,6 +208,7 @@ impl Default for EnvConfig {
             sort_pedestrians: true,
             consider_vehicles: false,
             human_driver: false,
+            random_start_heading: 0.0,
             robot: RobotConfig::default(),
             reward: RewardConfig::default(),
             splits: SplitConfig::default(),
@@ -298,6 +305,10 @@ impl EnvConfig {
         if !(k.is_finite() && k >= 0.0) {
             return bad("env.reward.prediction_reward_scale", format!("{k}, but it must be a finite number ≥ 0"));
         }
+        let p = self.random_start_heading;
+        if !(0.0..=1.0).contains(&p) {
+            return bad("env.random_start_heading", format!("{p}, but it is a probability: it must lie in [0, 1]"));
+        }
         let p = self.reward.collision_probability_threshold;
         if !(p > 0.0 && p < 1.0) {
             return bad("env.reward.collision_probability_threshold", format!("{p}, but it must lie in (0, 1)"));
@@ -376,6 +387,8 @@ mod tests {
         let mut c = EnvConfig::default();
         c.reward.prediction_reward_scale = -1.0;
         assert_eq!(c.validate().unwrap_err().field, "env.reward.prediction_reward_scale");
+        let c = EnvConfig { random_start_heading: 1.5, ..Default::default() };
+        assert_eq!(c.validate().unwrap_err().field, "env.random_start_heading");
     }
 
     #[test]

@@ -366,6 +366,14 @@ impl CrowdEnv {
         self.update_present();
     }
 
+    /// Between [`Self::begin_reset`] and the first observation: turns the AV to `theta`, its speed
+    /// kept along the new heading (`env.random_start_heading`).
+    pub fn turn_at_reset(&mut self, theta: f32) {
+        assert_eq!(self.steps, 0, "the AV is turned at reset only");
+        let v = self.robot.v;
+        self.robot = RobotState { vx: v * theta.cos(), vy: v * theta.sin(), theta, ..self.robot };
+    }
+
     /// Phase one of a step: clip the action, move the AV and the world, compute the env reward
     /// and termination (spec Appendix A up to `calc_reward`).
     pub fn advance(&mut self, action: Action) -> Transition {

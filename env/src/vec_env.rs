@@ -7,8 +7,8 @@
 
 use std::sync::Arc;
 
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
@@ -42,7 +42,7 @@ pub struct ScenarioSchedule {
 
 impl ScenarioSchedule {
     pub fn new(len: usize, seed: u64, index: u64) -> ScenarioSchedule {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(index));
+        let mut rng = env_rng(seed, index);
         let mut order: Vec<usize> = (0..len).collect();
         order.shuffle(&mut rng);
         ScenarioSchedule { order, cursor: 0, rng }
@@ -59,9 +59,18 @@ impl ScenarioSchedule {
     }
 }
 
+/// Env `index`'s generator of a vector seeded with `seed`; `stream` keeps its uses apart, so one
+/// use never shifts another's draws.
+fn env_rng(seed: u64, index: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(index))
+}
+
 struct Slot {
     env: CrowdEnv,
     schedule: ScenarioSchedule,
+    /// Draws the start headings of `env.random_start_heading` (its own stream: the scenario order
+    /// is the same whatever the probability).
+    turns: ChaCha8Rng,
     tracker: EpisodeTracker,
     /// The tracker of the episode that ended this step (its last reward is not final until the
     /// prediction phase).
@@ -89,6 +98,11 @@ impl Slot {
     fn start_episode(&mut self) {
         let index = self.schedule.next_scenario();
         self.env.begin_reset(index);
+        let p = self.env.config().random_start_heading;
+        if p > 0.0 && self.turns.random_bool(p) {
+            let theta = self.turns.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            self.env.turn_at_reset(theta);
+        }
         let start = [self.env.robot().px, self.env.robot().py];
         self.finishing = Some(std::mem::replace(&mut self.tracker, EpisodeTracker::new(self.env.scenario().id, start)));
     }
@@ -145,8 +159,10 @@ impl VecEnv {
         for i in 0..n {
             let env = CrowdEnv::new(cfg.clone(), scenarios.clone(), predictor.clone())?;
             let schedule = ScenarioSchedule::new(scenarios.len(), seed, i as u64);
+            let mut turns = env_rng(seed, i as u64);
+            turns.set_stream(1);
             let tracker = EpisodeTracker::new(0, [0.0; 2]);
-            slots.push(Slot { env, schedule, tracker, finishing: None, pending: None, result: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
+            slots.push(Slot { env, schedule, turns, tracker, finishing: None, pending: None, result: None, terminal_pos: [0.0; 2], forecasts: Vec::new() });
         }
         let predictor = slots[0].env.predictor().cloned();
         let mut v = VecEnv { slots, predictor, pool, results: Vec::with_capacity(n) };
@@ -280,6 +296,44 @@ mod tests {
         let mut first: Vec<usize> = a[0][..5].to_vec();
         first.sort();
         assert_eq!(first, vec![0, 1, 2, 3, 4]);
+    }
+
+    /// Each new episode's start heading and scenario over 200 steps of 3 envs.
+    fn start_headings(cfg: &EnvConfig) -> (Vec<f32>, Vec<Vec<usize>>) {
+        let mut v = VecEnv::new(cfg, list(), None, 3, 2, 7).unwrap();
+        let mut headings: Vec<f32> = v.envs().map(|e| e.robot().theta).collect();
+        let mut order = vec![Vec::new(); 3];
+        for _ in 0..200 {
+            let out = v.step(&[[0.6, 0.0]; 3]).to_vec();
+            for (i, r) in out.iter().enumerate() {
+                if let Some(ep) = &r.episode {
+                    order[i].push(ep.scenario);
+                    let robot = v.env(i).robot();
+                    assert!((robot.vx.hypot(robot.vy) - robot.v).abs() < 1e-5 && (robot.vy.atan2(robot.vx) - robot.theta).abs() < 1e-5 || robot.v == 0.0);
+                    headings.push(robot.theta);
+                }
+            }
+        }
+        (headings, order)
+    }
+
+    #[test]
+    fn random_start_headings_turn_training_resets_only_and_keep_the_scenario_order() {
+        let (data, order) = start_headings(&EnvConfig::default());
+        assert!(data.iter().all(|&t| t == 0.0), "every test car drives along +x: {data:?}");
+        let turned_cfg = EnvConfig { random_start_heading: 1.0, ..EnvConfig::default() };
+        let (turned, turned_order) = start_headings(&turned_cfg);
+        assert_eq!(turned_order, order, "the headings draw from their own stream");
+        assert!(turned.len() > 20 && turned.iter().all(|t| (-std::f32::consts::PI..std::f32::consts::PI).contains(t)));
+        let backwards = turned.iter().filter(|t| t.abs() > std::f32::consts::FRAC_PI_2).count();
+        assert!(backwards > turned.len() / 4 && backwards < turned.len() * 3 / 4, "{backwards} of {} face backwards", turned.len());
+        let half = EnvConfig { random_start_heading: 0.5, ..EnvConfig::default() };
+        let kept = start_headings(&half).0.iter().filter(|&&t| t == 0.0).count();
+        assert!(kept > turned.len() / 4 && kept < turned.len() * 3 / 4, "{kept} of {} kept", turned.len());
+        // An evaluation reset is the data's, whatever the probability.
+        let mut single = CrowdEnv::new(turned_cfg, list(), None).unwrap();
+        single.reset(0);
+        assert_eq!(single.robot().theta, 0.0);
     }
 
     #[test]
