@@ -160,6 +160,11 @@ pub struct Fixes {
     pub float64_kinematics: bool,
     /// Report heading in (−π, π] after RL steps too, instead of [0, 2π) (§14.2 item 16).
     pub wrap_rl_heading: bool,
+    /// At reset, an ego standing still (data speed under 0.1 m/s) faces the way it leaves: towards
+    /// its first logged position 1 m or more from the start. The authors' heading is the
+    /// direction of the velocity (§6), for a car at rest the jitter of its position: test scenes
+    /// 304 and 307 start 141° and 178° away from the goal.
+    pub at_rest_heading_from_path: bool,
 }
 
 /// The whole simulator configuration (TOML section `[env]`).

@@ -16,6 +16,10 @@ use crate::prediction::{PedestrianForecast, PredictionRequest, TrajectoryPredict
 use crate::scenario::{AgentState, Scenario};
 use crate::{HISTORY, HORIZON};
 
+/// Below this data speed an ego stands still for `fixes.at_rest_heading_from_path`: 5 cm a
+/// frame, the size of the recording's position jitter.
+const AT_REST_MPS: f32 = 0.1;
+
 /// The raw policy output: `[speed fraction, heading-change fraction]`, clipped by the env to
 /// `[−1, 1]` after scaling (spec §6).
 pub type Action = [f32; 2];
@@ -359,6 +363,12 @@ impl CrowdEnv {
         let s = self.scenario.ego[self.frame];
         let (vx, vy) = (s[2], s[3]);
         self.robot = RobotState { px: s[0], py: s[1], vx, vy, v: (vx * vx + vy * vy).sqrt(), theta: vy.atan2(vx) };
+        if self.cfg.fixes.at_rest_heading_from_path && self.robot.v < AT_REST_MPS {
+            let leaving = self.scenario.ego[self.frame..self.scenario.length].iter().find(|e| (e[0] - s[0]).hypot(e[1] - s[1]) >= 1.0);
+            if let Some(e) = leaving {
+                self.robot.theta = (e[1] - s[1]).atan2(e[0] - s[0]);
+            }
+        }
         self.history.copy_from_slice(&self.scenario.ego[0..HISTORY]);
         self.potential = -self.distance_to_goal();
         self.steps = 0;
@@ -679,6 +689,27 @@ mod tests {
         let s = RobotState { px: 30.0, py: 40.0, theta: 1.0, ..Default::default() };
         let (a, b) = (unicycle_f32(&s, 3.0, 0.05, 0.5, 1e-4), unicycle_f64(&s, 3.0, 0.05, 0.5, 1e-4));
         close(a.px as f64, b.px as f64, 1e-4);
+    }
+
+    #[test]
+    fn an_ego_at_rest_faces_the_way_it_leaves_with_the_fix_only() {
+        // Parked at (0, 0) until frame 9 with a backwards jitter of 0.02 m/s, then off along +y.
+        let mut rows: Vec<_> = (0..10).map(|f| (f, 0.0, 0.0, -0.02, 0.0)).collect();
+        rows.extend((10..40).map(|f| (f, 0.0, (f - 9) as f32, 0.0, 2.0)));
+        let parked = scenarios(&[crate::testkit::Track { label: "car", id: 1116, rows }]);
+        let mut faithful = CrowdEnv::new(EnvConfig::default(), parked.clone(), None).unwrap();
+        faithful.reset(0);
+        close(faithful.robot().theta as f64, std::f64::consts::PI, 1e-6);
+        let mut cfg = EnvConfig::default();
+        cfg.fixes.at_rest_heading_from_path = true;
+        let mut fixed = CrowdEnv::new(cfg.clone(), parked, None).unwrap();
+        fixed.reset(0);
+        close(fixed.robot().theta as f64, std::f64::consts::FRAC_PI_2, 1e-6);
+        assert_eq!(fixed.robot().v, faithful.robot().v, "only the heading changes");
+        // A moving ego keeps the data's heading.
+        let mut moving = env(cfg, vec![]);
+        moving.reset(0);
+        assert_eq!(moving.robot().theta, 0.0);
     }
 
     #[test]

@@ -298,12 +298,12 @@ mod tests {
         assert_eq!(first, vec![0, 1, 2, 3, 4]);
     }
 
-    /// Each new episode's start heading and scenario over 200 steps of 3 envs.
+    /// Each new episode's start heading and scenario over 600 steps of 3 envs.
     fn start_headings(cfg: &EnvConfig) -> (Vec<f32>, Vec<Vec<usize>>) {
         let mut v = VecEnv::new(cfg, list(), None, 3, 2, 7).unwrap();
         let mut headings: Vec<f32> = v.envs().map(|e| e.robot().theta).collect();
         let mut order = vec![Vec::new(); 3];
-        for _ in 0..200 {
+        for _ in 0..600 {
             let out = v.step(&[[0.6, 0.0]; 3]).to_vec();
             for (i, r) in out.iter().enumerate() {
                 if let Some(ep) = &r.episode {
@@ -323,13 +323,17 @@ mod tests {
         assert!(data.iter().all(|&t| t == 0.0), "every test car drives along +x: {data:?}");
         let turned_cfg = EnvConfig { random_start_heading: 1.0, ..EnvConfig::default() };
         let (turned, turned_order) = start_headings(&turned_cfg);
-        assert_eq!(turned_order, order, "the headings draw from their own stream");
+        // Turned episodes last longer, so fewer of them: the same order, cut short.
+        for (turned, data) in turned_order.iter().zip(&order) {
+            assert!(turned.len() >= 5 && data.starts_with(turned), "the headings draw from their own stream: {turned:?} vs {data:?}");
+        }
         assert!(turned.len() > 20 && turned.iter().all(|t| (-std::f32::consts::PI..std::f32::consts::PI).contains(t)));
         let backwards = turned.iter().filter(|t| t.abs() > std::f32::consts::FRAC_PI_2).count();
         assert!(backwards > turned.len() / 4 && backwards < turned.len() * 3 / 4, "{backwards} of {} face backwards", turned.len());
         let half = EnvConfig { random_start_heading: 0.5, ..EnvConfig::default() };
-        let kept = start_headings(&half).0.iter().filter(|&&t| t == 0.0).count();
-        assert!(kept > turned.len() / 4 && kept < turned.len() * 3 / 4, "{kept} of {} kept", turned.len());
+        let some = start_headings(&half).0;
+        let kept = some.iter().filter(|&&t| t == 0.0).count();
+        assert!(kept > some.len() / 4 && kept < some.len() * 3 / 4, "{kept} of {} kept", some.len());
         // An evaluation reset is the data's, whatever the probability.
         let mut single = CrowdEnv::new(turned_cfg, list(), None).unwrap();
         single.reset(0);
