@@ -37,6 +37,8 @@ COMPARISONS = [
     ("1: collisions, with the penalty, No pred vs UAW-PCG", ("saturation", "drl-no-pred-l2"), ("saturation", "drl-uaw-pcg-l2"), "collision_rate"),
     ("2: collisions, with the penalty, PCG vs UAW-PCG", ("saturation", "drl-pcg-l2"), ("saturation", "drl-uaw-pcg-l2"), "collision_rate"),
     ("penalty vs none, No pred", ("saturation", "drl-no-pred-l2"), ("table3", "drl-no-pred"), "success_rate"),
+    ("turned starts vs none, UAW-PCG with penalty", ("start_heading", "drl-uaw-pcg-l2-turned"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
+    ("time-outs, UAW-PCG+penalty: none vs turned", ("saturation", "drl-uaw-pcg-l2"), ("start_heading", "drl-uaw-pcg-l2-turned"), "timeout_rate"),
 ]
 
 

@@ -24,7 +24,7 @@ import math
 import subprocess
 from pathlib import Path
 
-EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios", "discount", "saturation"]
+EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_penalty", "danger_penalty", "mirrored_scenarios", "discount", "saturation", "start_heading"]
 
 
 def group(experiment: str, run: str) -> str:
@@ -42,6 +42,8 @@ def group(experiment: str, run: str) -> str:
         if run.startswith("drl-no-pred"):
             return "pre-tanh penalty, no prediction"
         return f"pre-tanh penalty, prediction, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
+    if experiment == "start_heading":
+        return "pre-tanh penalty and turned starts, prediction, r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if run.startswith("drl-no-pred"):

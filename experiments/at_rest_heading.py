@@ -1,0 +1,81 @@
+#!/usr/bin/env python3
+"""What the two test scenes that start facing away from the goal cost every trained policy.
+
+In test scenes 304 and 307 the logged car stands still at reset, so the AV's heading (the data's
+velocity direction, spec environment.md §6) is the jitter of its position: 141° and 178° away from
+the goal. This script evaluates every committed policy (results/<experiment>/<run>/seed-<s>/policy)
+on the test split once more, with `env.fixes.at_rest_heading_from_path = true` added to the run's
+own config (the ego at rest faces the way it leaves), and compares each episode with the committed
+`test_episodes.csv`. A diagnostic of the explanation, not a Table III number: the fix changes the
+test scenes. Standard library only:
+
+    CROWDNAV_DATA_DIR=... python3 experiments/at_rest_heading.py target/release/crowdnav [--out FILE]
+
+Prints one line per seed-run (test success without and with the fix, the outcomes of 304 and 307,
+and whether every other episode is unchanged), then the outcome counts of the two scenes and the
+mean success per run.
+"""
+
+import argparse
+import collections
+import csv
+import subprocess
+import tempfile
+from pathlib import Path
+
+SCENES = ("304", "307")
+
+
+def episodes(path: Path) -> dict[str, dict[str, str]]:
+    with path.open() as f:
+        return {r["scenario"]: r for r in csv.DictReader(f)}
+
+
+def success(eps: dict[str, dict[str, str]]) -> float:
+    return sum(r["outcome"] == "success" for r in eps.values()) / len(eps)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("binary", help="a crowdnav binary (CROWDNAV_DATA_DIR set)")
+    ap.add_argument("--results", type=Path, default=Path("results"))
+    ap.add_argument("--out", type=Path, help="also write the per-seed lines to this TSV file")
+    args = ap.parse_args()
+
+    lines, rows = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in sorted(args.results.glob("*/*/seed-*")):
+            if not (seed / "policy").is_dir():
+                continue
+            text = (seed / "config.toml").read_text()
+            if "[env.fixes]\n" not in text:
+                raise SystemExit(f"{seed}/config.toml: no [env.fixes] table to add the fix to")
+            config = Path(tmp) / "config.toml"
+            config.write_text(text.replace("[env.fixes]\n", "[env.fixes]\nat_rest_heading_from_path = true\n", 1))
+            fixed_csv = Path(tmp) / "episodes.csv"
+            cmd = [args.binary, "eval", "--planner", "policy", "--checkpoint", str(seed / "policy"), "--config", str(config), "--split", "test", "--format", "json", "--episodes-csv", str(fixed_csv)]
+            subprocess.run(cmd, check=True, capture_output=True)
+            old, new = episodes(seed / "test_episodes.csv"), episodes(fixed_csv)
+            others_same = all((new[k]["outcome"], new[k]["steps"]) == (old[k]["outcome"], old[k]["steps"]) for k in old if k not in SCENES)
+            run = "/".join(seed.parts[-3:-1])
+            rows.append((run, success(old), success(new), [old[k]["outcome"] for k in SCENES], [new[k]["outcome"] for k in SCENES], others_same))
+            line = f"{seed}\t{success(old):.3f}\t{success(new):.3f}\t" + "\t".join(f"{old[k]['outcome']}->{new[k]['outcome']}" for k in SCENES) + f"\t{others_same}"
+            lines.append(line)
+            print(line, flush=True)
+    if args.out:
+        header = "seed_run\ttest_success\tfixed_success\t" + "\t".join(f"scene_{k}" for k in SCENES) + "\tothers_unchanged\n"
+        args.out.write_text(header + "\n".join(lines) + "\n")
+
+    print(f"\n{len(rows)} seed-runs; every other episode unchanged in {sum(r[5] for r in rows)}")
+    for i, k in enumerate(SCENES):
+        print(f"scene {k}: data heading {dict(collections.Counter(r[3][i] for r in rows))}, with the fix {dict(collections.Counter(r[4][i] for r in rows))}")
+    by_run = collections.defaultdict(list)
+    for r in rows:
+        by_run[r[0]].append(r)
+    print("\nmean test success per run (seeds): data heading -> with the fix")
+    for run, rs in by_run.items():
+        print(f"  {run:55s} ({len(rs):2d}) {sum(r[1] for r in rs) / len(rs):.3f} -> {sum(r[2] for r in rs) / len(rs):.3f}")
+
+
+if __name__ == "__main__":
+    main()
