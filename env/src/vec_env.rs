@@ -273,17 +273,7 @@ mod tests {
     }
 
     fn episode_order(seed: u64) -> Vec<Vec<usize>> {
-        let mut v = VecEnv::new(&EnvConfig::default(), list(), None, 3, 2, seed).unwrap();
-        let mut seen = vec![Vec::new(); 3];
-        for _ in 0..200 {
-            let out = v.step(&[[0.6, 0.0]; 3]).to_vec();
-            for (i, r) in out.iter().enumerate() {
-                if let Some(ep) = &r.episode {
-                    seen[i].push(ep.scenario);
-                }
-            }
-        }
-        seen
+        episodes(&EnvConfig::default(), seed, 200).1
     }
 
     #[test]
@@ -298,12 +288,13 @@ mod tests {
         assert_eq!(first, vec![0, 1, 2, 3, 4]);
     }
 
-    /// Each new episode's start heading and scenario over 600 steps of 3 envs.
-    fn start_headings(cfg: &EnvConfig) -> (Vec<f32>, Vec<Vec<usize>>) {
-        let mut v = VecEnv::new(cfg, list(), None, 3, 2, 7).unwrap();
+    /// Three envs driving at 0.6 v_max for `steps` steps: every episode's start heading (the
+    /// first three at construction) and each env's order of finished scenarios.
+    fn episodes(cfg: &EnvConfig, seed: u64, steps: usize) -> (Vec<f32>, Vec<Vec<usize>>) {
+        let mut v = VecEnv::new(cfg, list(), None, 3, 2, seed).unwrap();
         let mut headings: Vec<f32> = v.envs().map(|e| e.robot().theta).collect();
         let mut order = vec![Vec::new(); 3];
-        for _ in 0..600 {
+        for _ in 0..steps {
             let out = v.step(&[[0.6, 0.0]; 3]).to_vec();
             for (i, r) in out.iter().enumerate() {
                 if let Some(ep) = &r.episode {
@@ -319,10 +310,10 @@ mod tests {
 
     #[test]
     fn random_start_headings_turn_training_resets_only_and_keep_the_scenario_order() {
-        let (data, order) = start_headings(&EnvConfig::default());
+        let (data, order) = episodes(&EnvConfig::default(), 7, 600);
         assert!(data.iter().all(|&t| t == 0.0), "every test car drives along +x: {data:?}");
         let turned_cfg = EnvConfig { random_start_heading: 1.0, ..EnvConfig::default() };
-        let (turned, turned_order) = start_headings(&turned_cfg);
+        let (turned, turned_order) = episodes(&turned_cfg, 7, 600);
         // Turned episodes last longer, so fewer of them: the same order, cut short.
         for (turned, data) in turned_order.iter().zip(&order) {
             assert!(turned.len() >= 5 && data.starts_with(turned), "the headings draw from their own stream: {turned:?} vs {data:?}");
@@ -331,7 +322,7 @@ mod tests {
         let backwards = turned.iter().filter(|t| t.abs() > std::f32::consts::FRAC_PI_2).count();
         assert!(backwards > turned.len() / 4 && backwards < turned.len() * 3 / 4, "{backwards} of {} face backwards", turned.len());
         let half = EnvConfig { random_start_heading: 0.5, ..EnvConfig::default() };
-        let some = start_headings(&half).0;
+        let some = episodes(&half, 7, 600).0;
         let kept = some.iter().filter(|&&t| t == 0.0).count();
         assert!(kept > some.len() / 4 && kept < some.len() * 3 / 4, "{kept} of {} kept", some.len());
         // An evaluation reset is the data's, whatever the probability.
