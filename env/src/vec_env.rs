@@ -59,8 +59,8 @@ impl ScenarioSchedule {
     }
 }
 
-/// Env `index`'s generator of a vector seeded with `seed`; `stream` keeps its uses apart, so one
-/// use never shifts another's draws.
+/// Env `index`'s generator of a vector seeded with `seed`, on stream 0 (the scenario shuffle);
+/// other uses of the same seed move to another stream, so one never shifts another's draws.
 fn env_rng(seed: u64, index: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(index))
 }
