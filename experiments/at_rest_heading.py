@@ -50,8 +50,13 @@ def main() -> None:
             text = (seed / "config.toml").read_text()
             if "[env.fixes]\n" not in text:
                 raise SystemExit(f"{seed}/config.toml: no [env.fixes] table to add the fix to")
+            # Configs written since the option exists name it (false); older ones lack it.
+            if "at_rest_heading_from_path = false\n" in text:
+                text = text.replace("at_rest_heading_from_path = false\n", "at_rest_heading_from_path = true\n", 1)
+            else:
+                text = text.replace("[env.fixes]\n", "[env.fixes]\nat_rest_heading_from_path = true\n", 1)
             config = Path(tmp) / "config.toml"
-            config.write_text(text.replace("[env.fixes]\n", "[env.fixes]\nat_rest_heading_from_path = true\n", 1))
+            config.write_text(text)
             fixed_csv = Path(tmp) / "episodes.csv"
             cmd = [args.binary, "eval", "--planner", "policy", "--checkpoint", str(seed / "policy"), "--config", str(config), "--split", "test", "--format", "json", "--episodes-csv", str(fixed_csv)]
             subprocess.run(cmd, check=True, capture_output=True)
