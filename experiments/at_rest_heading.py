@@ -4,9 +4,9 @@
 In test scenes 304 and 307 the logged car stands still at reset, so the AV's heading (the data's
 velocity direction, spec environment.md §6) is the jitter of its position: 141° and 178° away from
 the goal. This script evaluates every committed policy (results/<experiment>/<run>/seed-<s>/policy)
-on the test split once more, with `env.fixes.at_rest_heading_from_path = true` added to the run's
-own config (the ego at rest faces the way it leaves), and compares each episode with the committed
-`test_episodes.csv`. A diagnostic of the explanation, not a Table III number: the fix changes the
+on the test split once more, in its own training env with `--set
+env.fixes.at_rest_heading_from_path=true` (the ego at rest faces the way it leaves), and compares
+each episode with the committed `test_episodes.csv`. A diagnostic of the explanation, not a Table III number: the fix changes the
 test scenes. Standard library only:
 
     CROWDNAV_DATA_DIR=... python3 experiments/at_rest_heading.py target/release/crowdnav [--out FILE]
@@ -47,18 +47,9 @@ def main() -> None:
         for seed in sorted(args.results.glob("*/*/seed-*")):
             if not (seed / "policy").is_dir():
                 continue
-            text = (seed / "config.toml").read_text()
-            if "[env.fixes]\n" not in text:
-                raise SystemExit(f"{seed}/config.toml: no [env.fixes] table to add the fix to")
-            # Configs written since the option exists name it (false); older ones lack it.
-            if "at_rest_heading_from_path = false\n" in text:
-                text = text.replace("at_rest_heading_from_path = false\n", "at_rest_heading_from_path = true\n", 1)
-            else:
-                text = text.replace("[env.fixes]\n", "[env.fixes]\nat_rest_heading_from_path = true\n", 1)
-            config = Path(tmp) / "config.toml"
-            config.write_text(text)
             fixed_csv = Path(tmp) / "episodes.csv"
-            cmd = [args.binary, "eval", "--planner", "policy", "--checkpoint", str(seed / "policy"), "--config", str(config), "--split", "test", "--format", "json", "--episodes-csv", str(fixed_csv)]
+            cmd = [args.binary, "eval", "--planner", "policy", "--checkpoint", str(seed / "policy"), "--set", "env.fixes.at_rest_heading_from_path=true"]
+            cmd += ["--split", "test", "--format", "json", "--episodes-csv", str(fixed_csv)]
             subprocess.run(cmd, check=True, capture_output=True)
             old, new = episodes(seed / "test_episodes.csv"), episodes(fixed_csv)
             others_same = all((new[k]["outcome"], new[k]["steps"]) == (old[k]["outcome"], old[k]["steps"]) for k in old if k not in SCENES)

@@ -12,7 +12,7 @@ use crowdnav_mpc::{MpcHandle, MpcVariant};
 use crowdnav_policy::TrainedPolicy;
 use crowdnav_predictor::{DropoutMode, PredictorOptions, PredictorSpec, Pretrained};
 
-use crate::config::{Config, load_scenarios};
+use crate::config::{Config, Setting, load_scenarios};
 use crate::output::{Format, print_table, progress};
 use crate::scenarios::SplitArg;
 
@@ -119,6 +119,11 @@ pub struct PlannerArgs {
     /// actions equal up to rounding (ours; off: the authors' computation).
     #[arg(long)]
     pub fused_linear_pairs: bool,
+    /// Sets one config field over the config (or the policy's own), repeatable:
+    /// `--set env.fixes.at_rest_heading_from_path=true`, `--set mpc.md_covariance=accumulated`. Unknown fields and
+    /// invalid values are refused with the field's name.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub settings: Vec<Setting>,
     /// The policy, once read: env, predictor, dropout and planner all come from it.
     #[arg(skip)]
     pub loaded: std::sync::OnceLock<Box<TrainedPolicy>>,
@@ -144,6 +149,7 @@ impl PlannerArgs {
             checkpoint: Some(checkpoint.to_path_buf()),
             pretrained: None,
             fused_linear_pairs: false,
+            settings: Vec::new(),
             loaded: Default::default(),
         }
     }
@@ -161,10 +167,7 @@ impl PlannerArgs {
     /// one), with the CLI overrides.
     pub fn env_config(&self) -> anyhow::Result<EnvConfig> {
         let trained = self.trained_policy()?;
-        let mut env = match (&self.config, trained) {
-            (None, Some(policy)) => policy.spec.env.clone(),
-            _ => Config::load(self.config.as_deref())?.env,
-        };
+        let mut env = self.config(trained)?.env;
         match (self.prediction, &self.predictor) {
             (Some(p), _) => env.prediction = p.mode(),
             // A user who names a predictor wants it used.
@@ -187,6 +190,15 @@ impl PlannerArgs {
         }
         env.validate()?;
         Ok(env)
+    }
+
+    /// `--config` (a policy's training env without one), then the `--set` fields.
+    fn config(&self, trained: Option<&TrainedPolicy>) -> anyhow::Result<Config> {
+        let cfg = match (&self.config, trained) {
+            (None, Some(policy)) => Config { env: policy.spec.env.clone(), ..Config::default() },
+            _ => Config::load(self.config.as_deref())?,
+        };
+        cfg.with_settings(&self.settings)
     }
 
     /// The policy of `--planner policy` (its spec and weights), from --checkpoint or --pretrained;
@@ -253,7 +265,7 @@ impl PlannerArgs {
             }
             p => {
                 let variant = p.mpc().expect("the other planners are MPC");
-                let cfg = Config::load(self.config.as_deref())?.mpc;
+                let cfg = self.config(None)?.mpc;
                 cfg.validate().map_err(|e| anyhow::anyhow!("config section [mpc]: {e}"))?;
                 let (planner, handle) = crowdnav_mpc::planner(variant, cfg);
                 (planner, Some(handle))

@@ -262,6 +262,7 @@ impl BaselineSpec {
             checkpoint: None,
             pretrained: None,
             fused_linear_pairs: false,
+            settings: Vec::new(),
             loaded: Default::default(),
         };
         args.env_config()?;

@@ -144,4 +144,21 @@ mod tests {
             assert_eq!(got, counts(want.episodes, [want.success_rate, want.collision_rate, want.timeout_rate]), "{}", s.name);
         }
     }
+
+    /// `--set` fields change a policy's own training env, and only those fields.
+    #[test]
+    fn settings_apply_over_a_shipped_policys_training_env() {
+        let s = &SHIPPED[0];
+        let setting = "env.fixes.at_rest_heading_from_path=true".parse().unwrap();
+        let args =
+            PlannerArgs { pretrained: Some(s.name.to_string()), checkpoint: None, settings: vec![setting], ..PlannerArgs::policy(std::path::Path::new("")) };
+        let mut want = s.policy().unwrap().spec.env.clone();
+        assert!(!want.fixes.at_rest_heading_from_path, "{} was trained with the fix", s.name);
+        want.fixes.at_rest_heading_from_path = true;
+        let got = args.env_config().unwrap();
+        assert_eq!(serde_json::to_value(&got).unwrap(), serde_json::to_value(&want).unwrap());
+        let bad = PlannerArgs { settings: vec!["env.fixes.at_rest_heading_from_path=2".parse().unwrap()], ..args };
+        let err = format!("{:#}", bad.env_config().unwrap_err());
+        assert!(err.contains("at_rest_heading_from_path"), "{err}");
+    }
 }

@@ -348,6 +348,7 @@ mod tests {
             checkpoint: None,
             pretrained: None,
             fused_linear_pairs: false,
+            settings: Vec::new(),
             loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();
@@ -395,6 +396,7 @@ mod tests {
             checkpoint: None,
             pretrained: None,
             fused_linear_pairs: false,
+            settings: Vec::new(),
             loaded: Default::default(),
         };
         let cfg = pa.env_config().unwrap();
