@@ -17,7 +17,7 @@ use crowdnav_policy::{InputFrame, Network, PolicyConfig, PolicySpec, PredictorRe
 use crowdnav_predictor::{PredictorSpec, Pretrained};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, load_scenarios};
+use crate::config::{Config, Setting, load_scenarios};
 
 /// The `[run]` section: what one training run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -176,6 +176,10 @@ pub struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Sets one config field over the file, repeatable: `--set run.seed=2`, `--set
+    /// env.random_start_heading=0.2`. The actors and every checkpoint get the result.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    settings: Vec<Setting>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -455,7 +459,7 @@ fn reap(mut child: Child, name: &str, grace: Duration) {
 }
 
 pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
-    let (mut cfg, _) = load(&args.config)?;
+    let mut cfg = load(&args.config)?.0.with_settings(&args.settings)?;
     size_kernel_pool(cfg.learner.threads, "learner.threads");
     if let Some(n) = args.actors {
         cfg.run.actors = n;

@@ -308,6 +308,19 @@ fn policies_lists_every_shipped_policy_with_its_provenance() {
 }
 
 #[test]
+fn train_and_eval_settings_reach_the_config_and_are_checked_by_field() {
+    let run = temp_dir("settings").join("run");
+    let train = ["train", "--config", "deploy/local.toml", "--steps", "1", "--run-dir", run.to_str().unwrap(), "--set"];
+    fails_with(&[&train[..], &["run.actors=0"]].concat(), "[run].actors must be at least 1");
+    fails_with(&[&train[..], &["env.random_start_heading=5"]].concat(), "`env.random_start_heading`: 5, but it is a probability");
+    fails_with(&[&train[..], &["ppo.no_such_field=1"]].concat(), "unknown field `no_such_field`");
+    fails_with(&[&train[..], &["seed"]].concat(), "expected KEY=VALUE");
+    assert!(!run.exists(), "a refused setting started the run");
+    let eval = ["eval", "--planner", "goal-seek", "--split", "validation", "--set", "env.reward.success_reward=fast"];
+    fails_with(&eval, "success_reward");
+}
+
+#[test]
 fn a_short_or_empty_shared_key_is_refused_before_anything_starts() {
     for key in ["", "0123456789"] {
         let out = Command::new(env!("CARGO_BIN_EXE_crowdnav"))
