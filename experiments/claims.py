@@ -34,6 +34,8 @@ COMPARISONS = [
     ("1: with the penalty, PCG vs No pred", ("saturation", "drl-pcg-l2"), ("saturation", "drl-no-pred-l2"), "success_rate"),
     ("2: with the penalty, UAW-PCG vs PCG", ("saturation", "drl-uaw-pcg-l2"), ("saturation", "drl-pcg-l2"), "success_rate"),
     ("1: with the penalty, GT vs No pred", ("saturation", "drl-gt-l2"), ("saturation", "drl-no-pred-l2"), "success_rate"),
+    ("1: with the penalty, UAW-PCG vs GT", ("saturation", "drl-uaw-pcg-l2"), ("saturation", "drl-gt-l2"), "success_rate"),
+    ("time-outs, with the penalty, GT vs UAW-PCG", ("saturation", "drl-gt-l2"), ("saturation", "drl-uaw-pcg-l2"), "timeout_rate"),
     ("1: collisions, with the penalty, No pred vs UAW-PCG", ("saturation", "drl-no-pred-l2"), ("saturation", "drl-uaw-pcg-l2"), "collision_rate"),
     ("2: collisions, with the penalty, PCG vs UAW-PCG", ("saturation", "drl-pcg-l2"), ("saturation", "drl-uaw-pcg-l2"), "collision_rate"),
     ("penalty vs none, No pred", ("saturation", "drl-no-pred-l2"), ("table3", "drl-no-pred"), "success_rate"),
