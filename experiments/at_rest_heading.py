@@ -6,8 +6,8 @@ velocity direction, spec environment.md ยง6) is the jitter of its position: 141ย
 the goal. This script evaluates every committed policy (results/<experiment>/<run>/seed-<s>/policy)
 on the test split once more, in its own training env with `--set
 env.fixes.at_rest_heading_from_path=true` (the ego at rest faces the way it leaves), and compares
-each episode with the committed `test_episodes.csv`. A diagnostic of the explanation, not a Table III number: the fix changes the
-test scenes. Standard library only:
+each episode with the committed `test_episodes.csv`. A diagnostic of the explanation, not a Table
+III number: the fix changes the test scenes. Standard library only:
 
     CROWDNAV_DATA_DIR=... python3 experiments/at_rest_heading.py target/release/crowdnav [--out FILE]
 

@@ -76,7 +76,7 @@ impl std::str::FromStr for Setting {
 }
 
 /// Sets each field of `settings` in `table` in order, creating the tables on its path.
-pub fn apply_settings(table: &mut toml::Table, settings: &[Setting]) -> anyhow::Result<()> {
+fn apply_settings(table: &mut toml::Table, settings: &[Setting]) -> anyhow::Result<()> {
     for s in settings {
         let (last, parents) = s.path.split_last().expect("a parsed path is never empty");
         let mut t = &mut *table;
