@@ -11,7 +11,9 @@ III number: the fix changes the test scenes. Standard library only:
 
     CROWDNAV_DATA_DIR=... python3 experiments/at_rest_heading.py target/release/crowdnav [--out FILE]
 
-Prints one line per seed-run (test success without and with the fix, the outcomes of 304 and 307,
+With --out, the seed-runs already listed in FILE are read from it, not evaluated again (a seed's
+committed policy and test episodes are final), so a rerun evaluates only the new ones. Prints one
+line per seed-run (test success without and with the fix, the outcomes of 304 and 307,
 and whether every other episode is unchanged), then the outcome counts of the two scenes and the
 mean success per run.
 """
@@ -39,13 +41,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("binary", help="a crowdnav binary (CROWDNAV_DATA_DIR set)")
     ap.add_argument("--results", type=Path, default=Path("results"))
-    ap.add_argument("--out", type=Path, help="also write the per-seed lines to this TSV file")
+    ap.add_argument("--out", type=Path, help="a TSV file of per-seed lines: those it lists are reused, then all are written to it")
     args = ap.parse_args()
 
+    known = {}
+    if args.out and args.out.exists():
+        with args.out.open() as f:
+            known = {line.split("\t", 1)[0]: line.rstrip("\n") for line in list(f)[1:] if line.strip()}
     lines, rows = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in sorted(args.results.glob("*/*/seed-*")):
             if not (seed / "policy").is_dir():
+                continue
+            run = "/".join(seed.parts[-3:-1])
+            if str(seed) in known:
+                line = known[str(seed)]
+                _, old_success, new_success, *scenes, others_same = line.split("\t")
+                outcomes = [s.split("->") for s in scenes]
+                rows.append((run, float(old_success), float(new_success), [o for o, _ in outcomes], [n for _, n in outcomes], others_same == "True"))
+                lines.append(line)
                 continue
             fixed_csv = Path(tmp) / "episodes.csv"
             cmd = [args.binary, "eval", "--planner", "policy", "--checkpoint", str(seed / "policy"), "--set", "env.fixes.at_rest_heading_from_path=true"]
@@ -53,7 +67,6 @@ def main() -> None:
             subprocess.run(cmd, check=True, capture_output=True)
             old, new = episodes(seed / "test_episodes.csv"), episodes(fixed_csv)
             others_same = all((new[k]["outcome"], new[k]["steps"]) == (old[k]["outcome"], old[k]["steps"]) for k in old if k not in SCENES)
-            run = "/".join(seed.parts[-3:-1])
             rows.append((run, success(old), success(new), [old[k]["outcome"] for k in SCENES], [new[k]["outcome"] for k in SCENES], others_same))
             line = f"{seed}\t{success(old):.3f}\t{success(new):.3f}\t" + "\t".join(f"{old[k]['outcome']}->{new[k]['outcome']}" for k in SCENES) + f"\t{others_same}"
             lines.append(line)
