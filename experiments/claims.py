@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The Welch's t-tests behind the README's "paper's four claims", from committed results only.
+"""The Welch's t-tests behind the "paper's four claims" of docs/results.md and the README, from committed results only.
 
 Each comparison takes one test-split rate per seed (results/<experiment>/<run>/seed-<s>/test.json,
 every seed that has one) and tests the difference of the seed means; standard library only:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""How the DRL seed-runs fail: the figures of the README's "How the runs fail" paragraph.
+"""How the DRL seed-runs fail: the figures of docs/results.md's "How the runs fail" paragraph.
 
 Reads only committed results (results/<experiment>/<run>/seed-<s>/{test.json, test_episodes.csv});
 standard library only:

@@ -49,7 +49,7 @@ pub struct Row {
     pub nav_time_s: Option<f64>,
     pub intrusion_ratio_pct: Option<f64>,
     /// Mean over all episodes of [`crowdnav_env::EpisodeRecord::start_speed_mps`], m/s: near
-    /// v_max (4.17) in a run that rushes (README, "How the runs fail"). None in rows written
+    /// v_max (4.17) in a run that rushes (docs/results.md, "How the runs fail"). None in rows written
     /// before it.
     #[serde(default)]
     pub start_speed_mps: Option<f64>,

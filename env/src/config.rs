@@ -101,7 +101,7 @@ pub struct RewardConfig {
     /// Ours, not the paper's: r_pred is off for transitions collected by policy versions below
     /// this, then rises linearly to `prediction_reward_scale` over `prediction_reward_ramp`
     /// versions: to tell whether r_pred harms only while a seed's mode (waiting for pedestrians
-    /// or rushing them) forms, in its first ~200 updates (README: it harms later too). 0
+    /// or rushing them) forms, in its first ~200 updates (docs/results.md: it harms later too). 0
     /// (default): the paper's reward throughout. Applied by the actors, which know the version;
     /// an env on its own (eval, Python) pays the full factor.
     pub prediction_reward_warmup: u64,

@@ -48,7 +48,7 @@ pub struct Intrusion {
 
 /// The steps whose mean speed an episode's `start_speed_mps` is: the first 5 s at the paper's
 /// 0.5 s step. A policy that never learned to slow down for the pedestrians near its start
-/// drives these at v_max (README, "How the runs fail").
+/// drives these at v_max (docs/results.md, "How the runs fail").
 pub const START_STEPS: usize = 10;
 
 /// Everything the metrics need about one finished episode.

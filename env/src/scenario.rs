@@ -197,7 +197,7 @@ pub enum TrainingScenarios {
     #[default]
     Recorded,
     /// Each recorded scenario and its mirror image across its start–goal line (ours): twice
-    /// the scenes to learn from (measured on the best recipe: no gain on test; README).
+    /// the scenes to learn from (measured on the best recipe: no gain on test; docs/results.md).
     RecordedAndMirrored,
 }
 

@@ -77,7 +77,7 @@ pub struct PpoConfig {
     /// mean before its tanh. The env clips sampled speeds at v_max, so early on, when faster is
     /// better, samples above the mean keep pushing z up; once |z| > 3 the tanh passes under 1 %
     /// of the gradient back, and a policy that drives at full speed from the first step can no
-    /// longer learn to slow down for the pedestrians near its start (README, "How the runs
+    /// longer learn to slow down for the pedestrians near its start (docs/results.md, "How the runs
     /// fail"). The penalty pulls z back where the gradient reaches it.
     pub mean_preactivation_l2: f32,
 }
