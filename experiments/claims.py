@@ -7,8 +7,11 @@ every seed that has one) and tests the difference of the seed means; standard li
     python3 experiments/claims.py
 
 Prints, per comparison: mean ± sample std and the seed count of each side, Welch's t, its
-Welch–Satterthwaite degrees of freedom and the two-sided p-value; then the paired t-test of the
-speed-dependent penalty on the seeds both No-pred rows share.
+Welch–Satterthwaite degrees of freedom, the two-sided p-value and the 95 % confidence interval of
+the difference; where the paper's Table III gives the same difference, whether it lies inside that
+interval (outside: the paper's size is refuted, whatever the direction). Then the one-sample tests
+of DRL rows against an MPC row (one deterministic evaluation, so a fixed number) and the paired
+t-test of the speed-dependent penalty on the seeds both No-pred rows share.
 """
 
 import json
@@ -17,6 +20,32 @@ import statistics as st
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+# Table III of the paper: (success, collision, time-out) per row.
+PAPER = {
+    "no-pred": (0.84, 0.07, 0.09),
+    "no-pred-sd": (0.90, 0.02, 0.09),
+    "pcg": (0.90, 0.05, 0.05),
+    "uaw-pcg": (0.95, 0.03, 0.02),
+    "gt": (0.95, 0.02, 0.03),
+    "mpc-ed-soft": (0.84, 0.07, 0.09),
+}
+RATES = ("success_rate", "collision_rate", "timeout_rate")
+
+# The paper's row behind each run trained with the paper's reward (the penalised `-l2` runs add only our
+# loss term); runs without `r_pred` have no row there.
+PAPER_ROW = {
+    "drl-no-pred": "no-pred",
+    "drl-no-pred-l2": "no-pred",
+    "drl-no-pred-sd": "no-pred-sd",
+    "drl-pcg": "pcg",
+    "drl-pcg-l2": "pcg",
+    "drl-uaw-pcg": "uaw-pcg",
+    "drl-uaw-pcg-l2": "uaw-pcg",
+    "drl-gt": "gt",
+    "drl-gt-l2": "gt",
+    "mpc-ed-soft": "mpc-ed-soft",
+}
 
 # (label, (experiment, run), (experiment, run), rate)
 COMPARISONS = [
@@ -41,6 +70,13 @@ COMPARISONS = [
     ("penalty vs none, No pred", ("saturation", "drl-no-pred-l2"), ("table3", "drl-no-pred"), "success_rate"),
     ("turned starts vs none, UAW-PCG with penalty", ("start_heading", "drl-uaw-pcg-l2-turned"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
     ("time-outs, UAW-PCG+penalty: none vs turned", ("saturation", "drl-uaw-pcg-l2"), ("start_heading", "drl-uaw-pcg-l2-turned"), "timeout_rate"),
+]
+
+# (label, DRL (experiment, run), MPC (experiment, row), rate): the seed means against one number.
+ONE_SAMPLE = [
+    ("4: with the penalty, UAW-PCG vs MPC ED soft", ("saturation", "drl-uaw-pcg-l2"), ("table3", "mpc-ed-soft"), "success_rate"),
+    ("4: collisions, UAW-PCG w/ penalty vs MPC ED soft", ("saturation", "drl-uaw-pcg-l2"), ("table3", "mpc-ed-soft"), "collision_rate"),
+    ("4: UAW-PCG without r_pred vs MPC ED soft", ("prediction_reward", "drl-uaw-pcg-no-rpred"), ("table3", "mpc-ed-soft"), "success_rate"),
 ]
 
 
@@ -82,11 +118,43 @@ def p_two_sided(t: float, dof: float) -> float:
     return betai(dof / 2.0, 0.5, dof / (dof + t * t))
 
 
-def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+def t_critical(dof: float, p: float = 0.05) -> float:
+    """The t beyond which the two-sided p-value falls under p (bisection; p_two_sided falls with t)."""
+    lo, hi = 0.0, 1e3
+    for _ in range(200):
+        mid = (lo + hi) / 2.0
+        lo, hi = (mid, hi) if p_two_sided(mid, dof) > p else (lo, mid)
+    return (lo + hi) / 2.0
+
+
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float, float]:
+    """Welch's t, its degrees of freedom, the two-sided p-value and the standard error of the difference."""
     va, vb = st.variance(a) / len(a), st.variance(b) / len(b)
-    t = (st.mean(a) - st.mean(b)) / math.sqrt(va + vb)
+    se = math.sqrt(va + vb)
+    t = (st.mean(a) - st.mean(b)) / se
     dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    return t, dof, p_two_sided(t, dof)
+    return t, dof, p_two_sided(t, dof), se
+
+
+def interval(diff: float, se: float, dof: float, paper: float | None) -> str:
+    half = t_critical(dof) * se
+    out = f"diff {diff:+.3f} [{diff - half:+.3f}, {diff + half:+.3f}]"
+    if paper is not None:
+        out += f"; paper {paper:+.3f} " + ("inside" if abs(paper - diff) <= half else "outside")
+    return out
+
+
+def paper_rate(run: str, rate: str) -> float | None:
+    row = PAPER_ROW.get(run)
+    return PAPER[row][RATES.index(rate)] if row else None
+
+
+def paper_diff(x: tuple[str, str], y: tuple[str, str], rate: str) -> float | None:
+    """The paper's difference, where its Table III has both sides as different rows."""
+    if PAPER_ROW.get(x[1]) == PAPER_ROW.get(y[1]):
+        return None
+    a, b = paper_rate(x[1], rate), paper_rate(y[1], rate)
+    return None if a is None or b is None else a - b
 
 
 def side(v: dict[int, float]) -> str:
@@ -96,8 +164,18 @@ def side(v: dict[int, float]) -> str:
 def main() -> None:
     for label, x, y, rate in COMPARISONS:
         a, b = rates(*x, rate), rates(*y, rate)
-        t, dof, p = welch(list(a.values()), list(b.values()))
-        print(f"{label:45s} {rate:15s} {side(a)} vs {side(b)}: t = {t:.2f}, dof = {dof:.1f}, p = {p:.3f}")
+        t, dof, p, se = welch(list(a.values()), list(b.values()))
+        diff = st.mean(a.values()) - st.mean(b.values())
+        print(f"{label:45s} {rate:15s} {side(a)} vs {side(b)}: t = {t:.2f}, dof = {dof:.1f}, p = {p:.3f}; {interval(diff, se, dof, paper_diff(x, y, rate))}")
+    for label, x, (experiment, row), rate in ONE_SAMPLE:
+        a = list(rates(*x, rate).values())
+        mpc = json.loads((RESULTS / experiment / row / "test.json").read_text())["summary"][rate]
+        se, dof = st.stdev(a) / math.sqrt(len(a)), len(a) - 1
+        t = (st.mean(a) - mpc) / se
+        print(
+            f"{label:45s} {rate:15s} {st.mean(a):.3f} ± {st.stdev(a):.3f} ({len(a)}) vs {mpc:.3f}: t = {t:.2f}, dof = {dof}, "
+            f"p = {p_two_sided(t, dof):.3f}; {interval(st.mean(a) - mpc, se, dof, paper_diff(x, (experiment, row), rate))}"
+        )
     nopred, sd = rates("table3", "drl-no-pred", "collision_rate"), rates("table3", "drl-no-pred-sd", "collision_rate")
     shared = sorted(set(nopred) & set(sd))
     d = [nopred[s] - sd[s] for s in shared]
