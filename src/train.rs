@@ -405,6 +405,8 @@ struct Supervised {
     restarts: u32,
     /// When a restart is due (it died; back-off running).
     due: Option<Instant>,
+    /// It died with no restarts left.
+    gave_up: bool,
 }
 
 impl Supervised {
@@ -421,6 +423,7 @@ impl Supervised {
             }
             if self.restarts >= limit {
                 tracing::error!("actor-{index} exited with {status}; not restarted ({} restarts, `actor.restart_limit` = {limit})", self.restarts);
+                self.gave_up = true;
                 return Ok(());
             }
             let wait = Duration::from_secs(1u64 << self.restarts.min(5)).min(Duration::from_secs(30));
@@ -508,7 +511,10 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
         tracing::info!("started {id} (pid {})", child.id());
         Ok(child)
     };
-    let mut actors = (0..cfg.run.actors).map(|i| Ok(Supervised { child: Some(spawn(i, 0)?), restarts: 0, due: None })).collect::<anyhow::Result<Vec<_>>>()?;
+    let mut actors = (0..cfg.run.actors)
+        .map(|i| Ok(Supervised { child: Some(spawn(i, 0)?), restarts: 0, due: None, gave_up: false }))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut abandoned = false;
     let batch = cfg.run.actors * cfg.actor.envs;
     let launch = Launch { run_dir: run_dir.clone(), steps: args.steps, resume: args.resume, batch_envs: batch, progress: !args.quiet, stop: stop.clone() };
     // The learner runs on its own thread; this one (the actors' parent: `die_with_parent` binds
@@ -526,6 +532,12 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
                     tracing::error!("actor-{i}: {e:#}");
                 }
             }
+            // With every actor of ours gone for good the learner would wait for rollouts forever.
+            if actors.iter().all(|a| a.gave_up) {
+                tracing::error!("every actor died with no restarts left: stopping the learner");
+                abandoned = true;
+                stop.store(true, Ordering::Relaxed);
+            }
         }
         learner.join().expect("the learner thread does not panic")
     });
@@ -539,6 +551,13 @@ pub fn train(args: TrainArgs, data: Option<&Path>) -> anyhow::Result<()> {
         reap(child, &format!("actor-{i}"), Duration::from_secs(10));
     }
     let summary = result?;
+    anyhow::ensure!(
+        !abandoned,
+        "every actor died with no restarts left (`actor.restart_limit` = {}): the training stopped at {} env steps; why is in {}; `--resume` continues it",
+        cfg.actor.restart_limit,
+        summary.counters.env_steps,
+        run_dir.join("logs").join("actor-*.log").display()
+    );
     println!("{}", serde_json::to_string_pretty(&summary)?);
     println!("metrics: {}; plot them with `crowdnav plot {}`", run_dir.join("metrics.jsonl").display(), run_dir.display());
     Ok(())

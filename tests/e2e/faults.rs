@@ -284,3 +284,27 @@ fn train_restarts_a_killed_actor_and_training_goes_on() {
     assert!(std::fs::read_to_string(run.join("logs/actor-1.restart-1.log")).unwrap().contains("got policy version"));
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// With every actor dead for good the learner would wait for rollouts forever (an experiment
+/// runner behind it too): `train` stops it, keeps what it trained, and fails naming the logs.
+#[test]
+fn train_stops_with_an_error_once_every_actor_is_dead_for_good() {
+    let dir = temp_dir("abandoned");
+    let cfg = config(&dir, "abandoned", 2, "checkpoint_every = 100");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("[actor]\n", "[actor]\nrestart_limit = 0\n");
+    std::fs::write(&cfg, text).unwrap();
+    let run = dir.join("run");
+    let mut train = Proc::start(&["train", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--quiet"], dir.join("train.log"));
+    wait_until(LIMIT, "two updates", || last_version(&run) >= 2, || logs(&[&train]));
+    for pid in actor_pids(&train.log_text()) {
+        // SAFETY: kill(2) on an actor pid that `train` logged (its child, alive: it sends chunks).
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+    }
+    let status = train.wait(LIMIT).unwrap_or_else(|| panic!("train kept waiting without actors:\n{}", train.log_text()));
+    let log = train.log_text();
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("every actor died with no restarts left (`actor.restart_limit` = 0)") && log.contains("`--resume` continues it"), "{log}");
+    let kept = std::fs::read_dir(run.join("checkpoints")).map(|d| d.count()).unwrap_or(0);
+    assert!(kept >= 1, "no checkpoint kept what it trained:\n{log}");
+    std::fs::remove_dir_all(dir).ok();
+}

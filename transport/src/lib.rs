@@ -350,7 +350,11 @@ pub async fn send_stop(session: &zenoh::Session, keys: &Keys, key: Option<&Chunk
 }
 
 /// The learner's side of weight distribution: broadcasts each new version and answers
-/// `weights/latest` queries with the newest one.
+/// `weights/latest` queries with the newest one. Replies always carry the bytes, never
+/// shared-memory descriptors: zenoh's orphan clean-up in another process starting or exiting
+/// on the host can unlink a pool in the instant between its creation and its lock, after which
+/// no receiver can open it and zenoh drops its descriptors silently; the query, which waiting
+/// actors repeat every 2 s, then still delivers every version.
 pub struct WeightsBroadcaster {
     /// This learner process's incarnation, stamped on every chunk.
     incarnation: u64,
@@ -381,7 +385,7 @@ impl WeightsBroadcaster {
             .callback(move |query| {
                 let chunks = answer.lock().expect("weights lock").clone();
                 for c in chunks {
-                    if let Err(e) = query.reply(reply_key.clone(), c).wait() {
+                    if let Err(e) = query.reply(reply_key.clone(), c.to_bytes().into_owned()).wait() {
                         tracing::warn!("weights/latest reply failed: {e}");
                     }
                 }
@@ -715,7 +719,8 @@ mod tests {
     /// Where this process may use zenoh's shared memory, a same-host receiver that offers it gets
     /// every piece in it, one that does not gets them over TCP, and a version bigger than the pool
     /// still arrives whole (the pieces that do not fit go over the link); elsewhere nothing is in
-    /// shared memory and both receivers still get every version.
+    /// shared memory and both receivers still get every version. A `weights/latest` query gets
+    /// the bytes either way, so it still works when the pool has been unlinked.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn weights_go_through_shared_memory_to_same_host_receivers_that_offer_it() {
         let port = free_port();
@@ -724,7 +729,7 @@ mod tests {
         let learner = open(&cfg).await.unwrap();
         let keys = Keys::new(&format!("shm-test-{}", std::process::id())).unwrap();
         let broadcaster = WeightsBroadcaster::new(&learner, &keys, Integrity::Blake3, shm).await.unwrap();
-        let (_s1, with, with_seen) = receiver(port, &keys, true).await;
+        let (s1, with, with_seen) = receiver(port, &keys, true).await;
         let (_s2, without, without_seen) = receiver(port, &keys, false).await;
         let blob = |pieces: usize| (0..pieces * WEIGHT_CHUNK_BYTES - 7).map(|i| (i * 31 % 251) as u8).collect::<Vec<u8>>();
         let small = blob(4);
@@ -753,5 +758,12 @@ mod tests {
         for l in [&with, &without] {
             assert_eq!(*wait_version(l, 2).await.blob, big);
         }
+
+        let replies = s1.get(keys.latest_weights()).consolidation(ConsolidationMode::None).await.unwrap();
+        let mut in_shm = Vec::new();
+        while let Ok(reply) = replies.recv_async().await {
+            in_shm.push(is_shm(reply.result().unwrap().payload()));
+        }
+        assert_eq!(in_shm, vec![false; 24], "weights/latest replies, receiver that offers shared memory");
     }
 }
