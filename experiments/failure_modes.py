@@ -29,6 +29,8 @@ EXPERIMENTS = ["table3", "prediction_reward", "table5", "budget", "collision_pen
 
 def group(experiment: str, run: str) -> str:
     if experiment == "budget":
+        if run.startswith("drl-uaw-pcg-l2-"):
+            return "pre-tanh penalty, 2 M in 1 M's updates, prediction, r_pred"
         if run.endswith("-batch2x"):
             return "2 M in 1 M's updates, prediction, no r_pred"
         return f"2 M, {'no prediction' if run.startswith('drl-no-pred') else 'prediction, no r_pred'}"
