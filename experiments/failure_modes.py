@@ -87,6 +87,7 @@ def main() -> None:
             rows = list(csv.DictReader(open(seed_dir / "test_episodes.csv")))
             early = [r for r in rows if r["outcome"] == "collision" and int(r["steps"]) <= args.early_steps]
             speeds = [float(r["speed_at_min_intrusion_mps"]) for r in early if r["speed_at_min_intrusion_mps"]]
+            collided = [r for r in rows if r["outcome"] == "collision"]
             success = [r for r in rows if r["outcome"] == "success"]
             runs.append(
                 {
@@ -99,6 +100,8 @@ def main() -> None:
                     "early": len(early),
                     "timeouts": sum(r["outcome"] == "timeout" for r in rows),
                     "speeds": speeds,
+                    "collision_speeds": [float(r["speed_at_min_intrusion_mps"]) for r in collided if r["speed_at_min_intrusion_mps"]],
+                    "collisions": len(collided),
                     "rushing": len(early) >= args.rushing,
                     "failed": {int(r["scenario"]): r["outcome"] for r in rows if r["outcome"] != "success"},
                     "policy": seed_dir / "policy",
@@ -146,6 +149,12 @@ def main() -> None:
     total = sum(len(v) for v in failures.values())
     print(f"the {len(other)} other seed-runs' {total} test failures by scenario (failed runs: collisions + time-outs): "
           + ", ".join(f"{k} {len(v)} ({v.count('collision')} + {v.count('timeout')})" for k, v in ranked[:8]))
+    # Whether the waiting runs' collisions could be avoided: the AV's speed at the episode's closest
+    # intrusion; near zero would be a pedestrian walking into an AV that had already stopped.
+    waiting = sorted(v for r in other for v in r["collision_speeds"])
+    if waiting:
+        print(f"the other seed-runs' {sum(r['collisions'] for r in other)} collisions: {len(waiting)} with an intrusion speed, "
+              f"median {waiting[len(waiting) // 2]:.2f} m/s, {sum(v < 0.5 for v in waiting)} below 0.5 m/s")
     # A run without a successful episode has no nav time and stays out of the correlation.
     timed = [r for r in runs if not math.isnan(r["nav_time_s"])]
     xs, ys = [r["nav_time_s"] for r in timed], [r["success"] for r in timed]
