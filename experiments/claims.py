@@ -11,7 +11,8 @@ Welch–Satterthwaite degrees of freedom, the two-sided p-value and the 95 % con
 the difference; where the paper's Table III gives the same difference, whether it lies inside that
 interval (outside: the paper's size is refuted, whatever the direction). Then the one-sample tests
 of DRL rows against an MPC row (one deterministic evaluation, so a fixed number) and the paired
-t-test of the speed-dependent penalty on the seeds both No-pred rows share.
+t-test of the speed-dependent penalty on the seeds both No-pred rows share, and the F-tests of the seed
+spreads in SPREADS.
 """
 
 import json
@@ -70,6 +71,8 @@ COMPARISONS = [
     ("penalty vs none, No pred", ("saturation", "drl-no-pred-l2"), ("table3", "drl-no-pred"), "success_rate"),
     ("turned starts vs none, UAW-PCG with penalty", ("start_heading", "drl-uaw-pcg-l2-turned"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
     ("time-outs, UAW-PCG+penalty: none vs turned", ("saturation", "drl-uaw-pcg-l2"), ("start_heading", "drl-uaw-pcg-l2-turned"), "timeout_rate"),
+    ("2 M batch 2x vs 1 M, UAW-PCG with penalty", ("budget", "drl-uaw-pcg-l2-2m-batch2x"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
+    ("collisions, UAW-PCG+penalty: 1 M vs 2 M batch 2x", ("saturation", "drl-uaw-pcg-l2"), ("budget", "drl-uaw-pcg-l2-2m-batch2x"), "collision_rate"),
 ]
 
 # (label, DRL (experiment, run), MPC (experiment, row), rate): the seed means against one number.
@@ -77,6 +80,12 @@ ONE_SAMPLE = [
     ("4: with the penalty, UAW-PCG vs MPC ED soft", ("saturation", "drl-uaw-pcg-l2"), ("table3", "mpc-ed-soft"), "success_rate"),
     ("4: collisions, UAW-PCG w/ penalty vs MPC ED soft", ("saturation", "drl-uaw-pcg-l2"), ("table3", "mpc-ed-soft"), "collision_rate"),
     ("4: UAW-PCG without r_pred vs MPC ED soft", ("prediction_reward", "drl-uaw-pcg-no-rpred"), ("table3", "mpc-ed-soft"), "success_rate"),
+]
+
+
+# The seed spread of two runs: the F-test of their variances (label, run, run, rate).
+SPREADS = [
+    ("spread, UAW-PCG+penalty: 1 M vs 2 M batch 2x", ("saturation", "drl-uaw-pcg-l2"), ("budget", "drl-uaw-pcg-l2-2m-batch2x"), "success_rate"),
 ]
 
 
@@ -176,6 +185,11 @@ def main() -> None:
             f"{label:45s} {rate:15s} {st.mean(a):.3f} ± {st.stdev(a):.3f} ({len(a)}) vs {mpc:.3f}: t = {t:.2f}, dof = {dof}, "
             f"p = {p_two_sided(t, dof):.3f}; {interval(st.mean(a) - mpc, se, dof, paper_diff(x, (experiment, row), rate))}"
         )
+    for label, x, y, rate in SPREADS:
+        a, b = list(rates(*x, rate).values()), list(rates(*y, rate).values())
+        f, d1, d2 = st.variance(a) / st.variance(b), len(a) - 1, len(b) - 1
+        below = betai(d1 / 2.0, d2 / 2.0, d1 * f / (d1 * f + d2))
+        print(f"{label:45s} {rate:15s} variance ratio F = {f:.2f} ({d1}, {d2} dof), two-sided p = {2 * min(below, 1 - below):.3f}")
     nopred, sd = rates("table3", "drl-no-pred", "collision_rate"), rates("table3", "drl-no-pred-sd", "collision_rate")
     shared = sorted(set(nopred) & set(sd))
     d = [nopred[s] - sd[s] for s in shared]
