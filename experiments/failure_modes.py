@@ -45,6 +45,8 @@ def group(experiment: str, run: str) -> str:
             return "pre-tanh penalty, no prediction"
         return f"pre-tanh penalty, prediction, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
     if experiment == "start_heading":
+        if "-2m-batch2x" in run:
+            return "pre-tanh penalty and turned starts, 2 M in 1 M's updates, prediction, r_pred"
         return "pre-tanh penalty and turned starts, prediction, r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"
