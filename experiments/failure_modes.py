@@ -87,9 +87,9 @@ def main() -> None:
         for test in sorted((args.results / experiment).glob("drl-*/seed-*/test.json")):
             seed_dir = test.parent
             rows = list(csv.DictReader(open(seed_dir / "test_episodes.csv")))
-            early = [r for r in rows if r["outcome"] == "collision" and int(r["steps"]) <= args.early_steps]
-            speeds = [float(r["speed_at_min_intrusion_mps"]) for r in early if r["speed_at_min_intrusion_mps"]]
             collided = [r for r in rows if r["outcome"] == "collision"]
+            early = [r for r in collided if int(r["steps"]) <= args.early_steps]
+            speeds = [float(r["speed_at_min_intrusion_mps"]) for r in early if r["speed_at_min_intrusion_mps"]]
             success = [r for r in rows if r["outcome"] == "success"]
             runs.append(
                 {
