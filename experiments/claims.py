@@ -73,6 +73,10 @@ COMPARISONS = [
     ("time-outs, UAW-PCG+penalty: none vs turned", ("saturation", "drl-uaw-pcg-l2"), ("start_heading", "drl-uaw-pcg-l2-turned"), "timeout_rate"),
     ("2 M batch 2x vs 1 M, UAW-PCG with penalty", ("budget", "drl-uaw-pcg-l2-2m-batch2x"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
     ("collisions, UAW-PCG+penalty: 1 M vs 2 M batch 2x", ("saturation", "drl-uaw-pcg-l2"), ("budget", "drl-uaw-pcg-l2-2m-batch2x"), "collision_rate"),
+    ("turned starts: spin penalty 50 vs 200", ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), ("start_heading", "drl-uaw-pcg-l2-turned"), "success_rate"),
+    ("time-outs, turned starts: spin 200 vs 50", ("start_heading", "drl-uaw-pcg-l2-turned"), ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), "timeout_rate"),
+    ("collisions, turned starts: spin 200 vs 50", ("start_heading", "drl-uaw-pcg-l2-turned"), ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), "collision_rate"),
+    ("turned, spin 50 vs no turns, UAW-PCG+penalty", ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
 ]
 
 # (label, DRL (experiment, run), MPC (experiment, row), rate): the seed means against one number.

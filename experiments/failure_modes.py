@@ -47,6 +47,8 @@ def group(experiment: str, run: str) -> str:
     if experiment == "start_heading":
         if "-2m-batch2x" in run:
             return "pre-tanh penalty and turned starts, 2 M in 1 M's updates, prediction, r_pred"
+        if run.endswith("-spin50"):
+            return "pre-tanh penalty and turned starts, spin penalty 50, prediction, r_pred"
         return "pre-tanh penalty and turned starts, prediction, r_pred"
     if experiment == "collision_penalty":
         return f"collision -40, {'no r_pred' if '-no-rpred' in run else 'r_pred'}"

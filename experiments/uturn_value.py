@@ -11,13 +11,13 @@ maximises. The drivers:
 * `away <v>`: straight on at v m/s, the way the AV faces (what the waiting runs do);
 * `turn <ρ> <v>`: turn towards the goal at ρ·0.1 rad a step at v m/s while the heading error
   exceeds 0.2 rad, then pursue the goal at v_max (steering ∝ heading error);
-* with `--fix`, the same in the scenes as `env.fixes.at_rest_heading_from_path` resets them.
-
-Scenes 255 and 293 (which start facing the goal) are printed as controls.
+and each again in the scenes as `env.fixes.at_rest_heading_from_path` resets them (facing the way
+the logged car leaves): the same drive without the turn, so the difference between the two is
+what the U-turn costs. `--spin-penalty` replaces the authors' 200 of r_spin = −200·r².
 
     python/ci.sh          # once: builds crowdnav_py into target/crowdnav-py-venv
     CROWDNAV_DATA_DIR=... target/crowdnav-py-venv/bin/python experiments/uturn_value.py \
-        [--config results/saturation/drl-uaw-pcg-l2/seed-1/config.toml] [--format json]
+        [--config results/saturation/drl-uaw-pcg-l2/seed-1/config.toml] [--spin-penalty 50] [--format json]
 """
 
 import argparse
@@ -76,7 +76,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="results/saturation/drl-uaw-pcg-l2/seed-1/config.toml")
     ap.add_argument("--format", choices=["table", "json"], default="table")
-    ap.add_argument("--scenes", default="304,307,255,293")
+    ap.add_argument("--scenes", default="304,307")
     ap.add_argument("--spin-penalty", type=float, help="env.reward.spin_penalty instead of the config's (the authors' 200)")
     args = ap.parse_args()
     scenes = [int(s) for s in args.scenes.split(",")]
