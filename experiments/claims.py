@@ -77,6 +77,10 @@ COMPARISONS = [
     ("time-outs, turned starts: spin 200 vs 50", ("start_heading", "drl-uaw-pcg-l2-turned"), ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), "timeout_rate"),
     ("collisions, turned starts: spin 200 vs 50", ("start_heading", "drl-uaw-pcg-l2-turned"), ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), "collision_rate"),
     ("turned, spin 50 vs no turns, UAW-PCG+penalty", ("start_heading", "drl-uaw-pcg-l2-turned-spin50"), ("saturation", "drl-uaw-pcg-l2"), "success_rate"),
+    ("Table V: r_g 100 vs 1", ("table5", "drl-uaw-pcg-rg100"), ("table5", "drl-uaw-pcg-rg1"), "success_rate"),
+    ("Table V, with the penalty: r_g 100 vs 1", ("table5", "drl-uaw-pcg-l2-rg100"), ("table5", "drl-uaw-pcg-l2-rg1"), "success_rate"),
+    ("Table V collisions, with the penalty: 100 vs 1", ("table5", "drl-uaw-pcg-l2-rg100"), ("table5", "drl-uaw-pcg-l2-rg1"), "collision_rate"),
+    ("Table V time-outs, with the penalty: 1 vs 100", ("table5", "drl-uaw-pcg-l2-rg1"), ("table5", "drl-uaw-pcg-l2-rg100"), "timeout_rate"),
 ]
 
 # (label, DRL (experiment, run), MPC (experiment, row), rate): the seed means against one number.

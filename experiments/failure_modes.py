@@ -55,6 +55,8 @@ def group(experiment: str, run: str) -> str:
     if run.startswith("drl-no-pred"):
         return "no prediction"
     if experiment == "table5":
+        if run.startswith("drl-uaw-pcg-l2-"):
+            return f"pre-tanh penalty, Table V {run.removeprefix('drl-uaw-pcg-l2-')}"
         return f"Table V {run.removeprefix('drl-uaw-pcg-')}"
     if run.endswith("-no-rpred"):
         return "prediction, no r_pred"
