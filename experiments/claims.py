@@ -81,6 +81,7 @@ COMPARISONS = [
     ("Table V, with the penalty: r_g 100 vs 1", ("table5", "drl-uaw-pcg-l2-rg100"), ("table5", "drl-uaw-pcg-l2-rg1"), "success_rate"),
     ("Table V collisions, with the penalty: 100 vs 1", ("table5", "drl-uaw-pcg-l2-rg100"), ("table5", "drl-uaw-pcg-l2-rg1"), "collision_rate"),
     ("Table V time-outs, with the penalty: 1 vs 100", ("table5", "drl-uaw-pcg-l2-rg1"), ("table5", "drl-uaw-pcg-l2-rg100"), "timeout_rate"),
+    ("Table V time-outs, with the penalty: 10 vs 100", ("saturation", "drl-uaw-pcg-l2"), ("table5", "drl-uaw-pcg-l2-rg100"), "timeout_rate"),
 ]
 
 # (label, DRL (experiment, run), MPC (experiment, row), rate): the seed means against one number.
